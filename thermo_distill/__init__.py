@@ -1,0 +1,20 @@
+"""thermo_distill: hierarchical supervision of thermal depth networks by frozen RGB foundation models (RGB-HS)."""
+
+from __future__ import annotations
+
+from . import functional
+from .functional import SupervisionOutput
+from .losses import CorrelationLoss, PooledCosineLoss, TemperatureKLLoss
+from .verification import LuminanceConfidence
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "__version__",
+    "functional",
+    "CorrelationLoss",
+    "PooledCosineLoss",
+    "TemperatureKLLoss",
+    "LuminanceConfidence",
+    "SupervisionOutput",
+]
