@@ -125,54 +125,135 @@ def _safe_divide(num: Tensor, den: Tensor) -> Tensor:
 # ----------------------------------------------------------------------------------------------------
 # map-level alignment: correlation (Gram) loss, Eq. 2
 # ----------------------------------------------------------------------------------------------------
-def _normalized_sum_and_difference(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
-    """``S = x/|x| + y/|y|`` and ``D = x/|x| - y/|y|`` per channel map, with ``D`` computed to full relative precision.
+def _inverse(norm: Tensor) -> Tensor:
+    """``1 / norm`` where ``norm > 0``, else 0 (the normalized version of a zero map is the zero map)."""
+    positive = norm > 0
+    return torch.where(positive, 1.0 / torch.where(positive, norm, 1.0), 0.0)
 
-    When the two maps are nearly equal, forming ``x/|x|`` and ``y/|y|`` and subtracting loses the digits that matter:
-    each normalized map carries a rounding error of one ulp times its scale, coherent over the whole map (the norm's
-    rounding), which is of the order of D itself when the maps agree to 1e-4. Instead
-    ``D = (x - y)/|x| + (y/|y|) * (|y| - |x|)/|x|`` with ``|y| - |x| = -<x - y, x + y> / (|x| + |y|)``, so every term
-    is computed from the exact difference ``x - y``.
+
+def _map_dot(a: Tensor, b: Tensor) -> Tensor:
+    """``<a, b>`` over the last two dims, ``(..., H, W)`` -> ``(..., 1, 1)``."""
+    return (a * b).sum(dim=(-2, -1), keepdim=True)
+
+
+def _sum_and_difference(x: Tensor, y: Tensor, normalize: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``S = X + Y``, ``D = X - Y`` of the (optionally unit-normalized) contiguous maps ``(..., H, W)``, and the
+    per-map inverse norms ``1/|x|``, ``1/|y|`` (0 for a zero map; 1 without normalization).
+
+    When the maps nearly agree, forming ``x/|x|`` and ``y/|y|`` and subtracting loses the digits that matter: each
+    unit map carries the rounding error of its norm, coherent over the whole map and of the order of D itself at a
+    relative difference of 1e-4. So D is built from the exact difference ``x - y`` instead:
+    ``D = (x - y)/|x| + y (1/|x| - 1/|y|)`` with ``1/|x| - 1/|y| = -<x - y, x + y> / (|x| |y| (|x| + |y|))``.
+    Where a map is zero the coefficients reduce to the plain difference of the unit maps (one of them is zero).
     """
-    dims = (-2, -1)
-    raw_d = x - y
-    norm_x = _safe_norm(x, dims)
-    norm_y = _safe_norm(y, dims)
-    unit_y = _safe_divide(y, norm_y)
-    unit_x = _safe_divide(x, norm_x)
-    both_nonzero = (norm_x > 0) & (norm_y > 0)
-    # |y| - |x| from the exact difference; where a map is zero the direct difference is already exact.
-    norm_gap = torch.where(
-        both_nonzero,
-        _safe_divide(-(raw_d * (x + y)).sum(dim=dims, keepdim=True), norm_x + norm_y),
-        norm_y - norm_x,
-    )
-    precise_d = _safe_divide(raw_d, norm_x) + unit_y * _safe_divide(norm_gap, norm_x)
-    # A zero map has no direction: there D is simply the difference of the unit maps (one of them is zero).
-    d = torch.where(both_nonzero, precise_d, unit_x - unit_y)
-    return unit_x + unit_y, d
+    if not normalize:
+        one = torch.ones((), dtype=x.dtype, device=x.device)
+        return x + y, x - y, one, one
+    inv_x = _inverse(torch.linalg.vector_norm(x, dim=(-2, -1), keepdim=True))
+    inv_y = _inverse(torch.linalg.vector_norm(y, dim=(-2, -1), keepdim=True))
+    d = x - y
+    both = (inv_x > 0) & (inv_y > 0)
+    gap_num = -(_map_dot(d, x) + _map_dot(d, y))
+    gap = torch.where(both, gap_num * inv_x * inv_y / torch.where(both, 1 / inv_x + 1 / inv_y, 1.0), 0.0)
+    # x = 0: D = -y/|y| = (x - y)/|y|;  y = 0: D = x/|x| = (x - y)/|x|;  both 0: D = 0.
+    d = d.mul_(torch.where(inv_x > 0, inv_x, inv_y)).addcmul_(y, gap)
+    s = torch.addcmul(d, y, 2 * inv_y)  # X + Y = D + 2Y
+    return s, d, inv_x, inv_y
 
 
-def _gram_difference_sq(x: Tensor, y: Tensor, normalize: bool) -> Tensor:
-    """``||x^T x - y^T y||_F^2`` for maps ``(B, C, R, K)`` -> ``(B, C)``; the Gram matrices are ``K x K``.
+def _as_matrices(t: Tensor, mode: str) -> Tensor:
+    """The ``R x K`` matrices whose ``K x K`` Gram the mode compares: columns (H, W), rows (W, H), positions (1, HW)."""
+    if mode == "rows":
+        return t.transpose(-2, -1)
+    if mode == "positions":
+        return t.flatten(-2).unsqueeze(-2)
+    return t
 
-    With ``S = x + y`` and ``D = x - y``: ``x^T x - y^T y = (S^T D + D^T S) / 2``, so every term is proportional to D
-    (expanding into three Gram norms cancels catastrophically when the maps agree). No matrix larger than
-    ``min(R, K)^2`` is formed: when ``K > R`` the identity
-    ``||(A + A^T)/2||^2 = (<S S^T, D D^T> + tr((D S^T)^2)) / 2`` with ``A = S^T D`` uses ``R x R`` products only.
+
+def _eye_like(m: Tensor) -> Tensor:
+    return torch.eye(m.shape[-1], dtype=m.dtype, device=m.device)
+
+
+class _GramDifference(torch.autograd.Function):
+    """Per channel map ``||X^T X - Y^T Y||_F^2``, maps ``(B, C, H, W)`` -> ``(B, C)``; X are the ``R x K`` matrices
+    of ``mode`` and the Gram matrices ``K x K``.
+
+    With ``S = X + Y`` and ``D = X - Y``: ``M = X^T X - Y^T Y = (S^T D + D^T S)/2``, so every term is proportional
+    to D (the expansion into three Gram norms cancels catastrophically when the maps agree). No matrix larger than
+    ``min(R, K)^2`` is formed: for ``K > R``, ``||M||^2 = (<P, E> + <Q, Q^T>)/2`` with the ``R x R`` products
+    ``P = S S^T``, ``E = D D^T``, ``Q = D S^T``.
+
+    The gradient is the closed form ``dL/dX = 4 X M``, ``dL/dY = -4 Y M``, projected for the normalization
+    (``g_x = (g_X - X <X, g_X>)/|x|`` with ``<X, X M> = c_x = <X^T X, M>`` and ``c_y = c_x - L``):
+
+    - ``K <= R``: ``g_x = x (4 g / |x|^2) (M - c_x I)`` and ``g_y = -y (4 g / |y|^2) (M - c_y I)``; saved for it:
+      the inputs and the small ``K x K`` matrix M;
+    - ``K > R``: ``4 X M = (P + Q) D + (Q^T + E) S``, ``4 Y M = (P - Q) D + (Q^T - E) S``, ``c_x = <P + Q^T, Q + E>/4``;
+      saved: S, D (what the naive form saves as the normalized maps) and the ``R x R`` products.
     """
-    if normalize:
-        s, d = _normalized_sum_and_difference(x, y)
-    else:
-        s, d = x + y, x - y
-    rows, cols = x.shape[-2], x.shape[-1]
-    if cols <= rows:
-        a = torch.matmul(s.transpose(-2, -1), d)  # (K, K)
-        return (a + a.transpose(-2, -1)).square().sum(dim=(-2, -1)) / 4
-    ss = torch.matmul(s, s.transpose(-2, -1))  # (R, R)
-    dd = torch.matmul(d, d.transpose(-2, -1))
-    ds = torch.matmul(d, s.transpose(-2, -1))
-    return ((ss * dd).sum(dim=(-2, -1)) + (ds * ds.transpose(-2, -1)).sum(dim=(-2, -1))) / 2
+
+    @staticmethod
+    def forward(ctx, x: Tensor, y: Tensor, mode: str, normalize: bool) -> Tensor:
+        s, d, inv_x, inv_y = _sum_and_difference(x.contiguous(), y.contiguous(), normalize)
+        s_m, d_m = _as_matrices(s, mode), _as_matrices(d, mode)
+        rows, cols = s_m.shape[-2], s_m.shape[-1]
+        ctx.mode, ctx.small_gram, ctx.input_shape = mode, cols <= rows, x.shape
+        if ctx.small_gram:
+            a = torch.matmul(s_m.transpose(-2, -1), d_m)  # (K, K)
+            m = (a + a.transpose(-2, -1)) / 2
+            value = m.square().sum(dim=(-2, -1))
+            c_x = c_y = None
+            if normalize:
+                x_m = _as_matrices(x, mode)
+                c_x = (torch.matmul(x_m.transpose(-2, -1), x_m) * m).sum(dim=(-2, -1), keepdim=True) * inv_x.square()
+                c_y = c_x - value[..., None, None]
+            ctx.save_for_backward(x, y, m, inv_x, inv_y, c_x, c_y)
+            return value
+        p = torch.matmul(s_m, s_m.transpose(-2, -1))  # (R, R)
+        e = torch.matmul(d_m, d_m.transpose(-2, -1))
+        q = torch.matmul(d_m, s_m.transpose(-2, -1))
+        qt = q.transpose(-2, -1)
+        value = ((p * e).sum(dim=(-2, -1)) + (q * qt).sum(dim=(-2, -1))) / 2
+        c_x = c_y = None
+        if normalize:
+            c_x = ((p + qt) * (q + e)).sum(dim=(-2, -1), keepdim=True) / 4
+            c_y = c_x - value[..., None, None]
+        ctx.save_for_backward(s_m, d_m, p, e, q, inv_x, inv_y, c_x, c_y)
+        return value
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None, None, None]:
+        mode, need_x, need_y = ctx.mode, ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        g = grad[..., None, None]
+        g_x = g_y = None
+        if ctx.small_gram:
+            x, y, m, inv_x, inv_y, c_x, c_y = ctx.saved_tensors
+            eye = _eye_like(m)
+            if need_x:
+                coef = 4 * g * m if c_x is None else (4 * g * inv_x.square()) * (m - c_x * eye)
+                g_x = torch.matmul(_as_matrices(x, mode), coef)
+            if need_y:
+                coef = -4 * g * m if c_y is None else (-4 * g * inv_y.square()) * (m - c_y * eye)
+                g_y = torch.matmul(_as_matrices(y, mode), coef)
+        else:
+            s_m, d_m, p, e, q, inv_x, inv_y, c_x, c_y = ctx.saved_tensors
+            qt, eye = q.transpose(-2, -1), _eye_like(p)
+            shift_x = 0 if c_x is None else 2 * c_x * eye
+            shift_y = 0 if c_y is None else 2 * c_y * eye
+            if need_x:
+                scale = g * inv_x
+                g_x = torch.matmul(scale * (p + q - shift_x), d_m) + torch.matmul(scale * (qt + e - shift_x), s_m)
+            if need_y:
+                scale = -g * inv_y
+                g_y = torch.matmul(scale * (p - q + shift_y), d_m) + torch.matmul(scale * (qt - e - shift_y), s_m)
+        if mode == "rows":
+            g_x = None if g_x is None else g_x.transpose(-2, -1)
+            g_y = None if g_y is None else g_y.transpose(-2, -1)
+        elif mode == "positions":
+            g_x = None if g_x is None else g_x.reshape(ctx.input_shape)
+            g_y = None if g_y is None else g_y.reshape(ctx.input_shape)
+        return g_x, g_y, None, None
 
 
 def correlation_loss(
@@ -223,12 +304,7 @@ def correlation_loss(
     _check_weight(weight, student.shape[0])
     dtype = _compute_dtype(student, teacher)
     with _full_precision(student):
-        x, y = student.to(dtype), teacher.to(dtype)
-        if mode == "rows":
-            x, y = x.transpose(-2, -1), y.transpose(-2, -1)
-        elif mode == "positions":
-            x, y = x.flatten(2).unsqueeze(-2), y.flatten(2).unsqueeze(-2)
-        per_sample = _gram_difference_sq(x, y, normalize).mean(dim=1)
+        per_sample = _GramDifference.apply(student.to(dtype), teacher.to(dtype), mode, normalize).mean(dim=1)
         return _reduce(per_sample, reduction, weight)
 
 
