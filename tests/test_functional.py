@@ -190,6 +190,45 @@ def test_modes_differ_and_rows_is_columns_transposed():
     torch.testing.assert_close(swapped, columns)
 
 
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("normalize", [True, False])
+def test_correlation_gradient_matches_reference_autograd(mode, normalize):
+    # the closed-form backward against autograd through the explicit-Gram reference, teacher grad included
+    s, t = perturbed_pair((2, 3, 5, 7), 0.3, seed=21, dtype=torch.float64)
+    s.requires_grad_(True)
+    t.requires_grad_(True)
+    weight = torch.tensor([0.7, 1.3], dtype=torch.float64)
+    (F.correlation_loss(s, t, mode=mode, normalize=normalize, weight=weight, reduction="sum")).backward()
+    ours = (s.grad.clone(), t.grad.clone())
+    s.grad = t.grad = None
+    (ref_correlation(s, t, mode, normalize) * weight).sum().backward()
+    torch.testing.assert_close(ours[0], s.grad, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(ours[1], t.grad, rtol=1e-9, atol=1e-12)
+    # a teacher without grad gets none, and the student's gradient is the same
+    s.grad = None
+    F.correlation_loss(s, t.detach(), mode=mode, normalize=normalize, weight=weight, reduction="sum").backward()
+    torch.testing.assert_close(s.grad, ours[0], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_correlation_non_contiguous_inputs(mode):
+    # maps straight from tokens_to_map are permuted views; results and gradients must not depend on the layout
+    tokens = torch.randn(2, 1 + 4 * 6, 5, requires_grad=True)
+    student = F.tokens_to_map(tokens, (4, 6), prefix_tokens=1)
+    assert not student.is_contiguous()
+    teacher = torch.randn(2, 5, 6, 4).transpose(-2, -1)  # (2, 5, 4, 6), a transposed view
+    assert not teacher.is_contiguous()
+    loss = F.correlation_loss(student, teacher, mode=mode)
+    loss.backward()
+    grad = tokens.grad.clone()
+    tokens.grad = None
+    dense = F.tokens_to_map(tokens, (4, 6), prefix_tokens=1).contiguous()
+    reference = F.correlation_loss(dense, teacher.contiguous(), mode=mode)
+    reference.backward()
+    torch.testing.assert_close(loss, reference)
+    torch.testing.assert_close(grad, tokens.grad)
+
+
 @pytest.mark.parametrize("reduction", ["none", "mean", "sum"])
 def test_reductions_and_weight(reduction):
     s, t = perturbed_pair((3, 4, 5, 6), 1.0, seed=5)

@@ -37,7 +37,7 @@ REDUCTIONS = ("none", "mean", "sum")
 CONTRAST_NORMS = ("max", "batch", "none")
 VERIFICATIONS = ("weight", "scale_student", "scale_teacher", None)
 
-# Luminance weights of ITU-R BT.709 (paper Eq. 7).
+# Luminance weights of ITU-R BT.709 (paper Eq. 8).
 _LUMA = (0.2126, 0.7152, 0.0722)
 # Largest population standard deviation of values in [0, 1] (half the pixels 0, half 1): C_CT / 0.5 lies in [0, 1].
 _MAX_STD_UNIT_INTERVAL = 0.5
@@ -434,10 +434,10 @@ def temperature_kl_loss(
 
 
 # ----------------------------------------------------------------------------------------------------
-# verification: brightness-contrast confidence, Eq. 7-10
+# verification: brightness-contrast confidence, Eq. 8-11
 # ----------------------------------------------------------------------------------------------------
 def luminance_confidence(rgb: Tensor, *, max_value: float = 255.0, contrast_norm: str = "max") -> Tensor:
-    r"""Brightness-contrast confidence of RGB images, paper Eq. 7-10, in [0, 1].
+    r"""Brightness-contrast confidence of RGB images, paper Eq. 8-11, in [0, 1].
 
     ``Y = 0.2126 R + 0.7152 G + 0.0722 B`` on ``rgb / max_value``; ``C_BT = mean(Y)``; ``C_CT = std(Y)``
     (population); ``C = (C_BT + C_CT) / 2``. The paper normalizes ``C_CT`` "into [0, 1]" without saying how:
@@ -533,7 +533,7 @@ def tokens_to_map(tokens: Tensor, grid: tuple[int, int], *, prefix_tokens: int =
 
 
 # ----------------------------------------------------------------------------------------------------
-# the combined objective, Eq. 3, 8, 11
+# the combined objective, Eq. 3, 7, 12
 # ----------------------------------------------------------------------------------------------------
 @dataclass
 class SupervisionOutput:
@@ -541,7 +541,7 @@ class SupervisionOutput:
 
     Attributes:
         loss: scalar, differentiable: ``lambda_map * map_loss + lambda_cos * cos_loss + lambda_kl * kl_loss``,
-            the alignment part of paper Eq. 11 (add it to the depth loss).
+            the alignment part of paper Eq. 12 (add it to the depth loss).
         map_loss: scalar, ``1/(N L) sum_n sum_l w_n L_corr^(n, l)`` (without its lambda; ``w_n`` = confidence under
             ``verification="weight"``, else 1). 0 when ``lambda_map == 0`` (not computed).
         cos_loss: scalar, the same average of ``L_cos`` (0 when ``lambda_cos == 0``).
@@ -590,13 +590,13 @@ def hierarchical_loss(
     confidence: Tensor | None = None,
     verification: str | None = "weight",
 ) -> SupervisionOutput:
-    r"""The alignment objective of RGB-HS over L layers and N samples, paper Eq. 3, 8 and 11.
+    r"""The alignment objective of RGB-HS over L layers and N samples, paper Eq. 3, 7 and 12.
 
     .. math::
         \frac{1}{N L} \sum_{n=1}^{N} \sum_{l=1}^{L} w_n \big[\lambda^l L_{corr} + \lambda^g_1 L_{cos}
         + \lambda^g_2 L_{KL}\big]^{(n, l)}
 
-    Verification (Eq. 10 and the sentence after it) by ``verification``:
+    Verification (Eq. 11 and the sentence after it) by ``verification``:
 
     - ``"weight"`` (default): ``w_n = C_n``, sample n's terms are weighted by its RGB confidence;
     - ``"scale_student"``: the Method's literal ``F_THR <- C * F_THR`` before the losses (``w_n = 1``); note that
@@ -608,8 +608,8 @@ def hierarchical_loss(
         student_maps: L thermal feature maps.
         teacher_maps: L RGB feature maps, each the shape of its student map (project and resize beforehand).
         lambda_map: :math:`\lambda^l` (Eq. 3).
-        lambda_cos: :math:`\lambda^g_1` (Eq. 8).
-        lambda_kl: :math:`\lambda^g_2` (Eq. 8).
+        lambda_cos: :math:`\lambda^g_1` (Eq. 7).
+        lambda_kl: :math:`\lambda^g_2` (Eq. 7).
         temperature: T of Eq. 6.
         corr_mode: ``mode`` of :func:`correlation_loss`.
         normalize: ``normalize`` of :func:`correlation_loss`.

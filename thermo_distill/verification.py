@@ -1,4 +1,4 @@
-"""Verification: the brightness-contrast confidence of the RGB image (paper Eq. 7-10)."""
+"""Verification: the brightness-contrast confidence of the RGB image (paper Eq. 8-11)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ __all__ = ["LuminanceConfidence"]
 
 
 class LuminanceConfidence(nn.Module):
-    """Scores RGB image quality in [0, 1]: ``(mean(Y) + std(Y) / 0.5) / 2`` on the BT.709 luminance, paper Eq. 7-10.
+    """Scores RGB image quality in [0, 1]: ``(mean(Y) + std(Y) / 0.5) / 2`` on the BT.709 luminance, paper Eq. 8-11.
 
     See :func:`thermo_distill.functional.luminance_confidence` for ``contrast_norm``.
 
