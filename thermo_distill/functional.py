@@ -174,6 +174,24 @@ def _eye_like(m: Tensor) -> Tensor:
     return torch.eye(m.shape[-1], dtype=m.dtype, device=m.device)
 
 
+def _two_products(
+    a: Tensor, u: Tensor, b: Tensor, v: Tensor, shift: Tensor | None, scale: Tensor, sign_b: int = 1
+) -> Tensor:
+    """``(scale * (a + shift I)) @ u + (scale * (b + sign_b * shift I)) @ v`` for batches of small square ``a``, ``b``
+    (modified in place) and ``R x K`` matrices ``u``, ``v``, without a map-sized temporary for the sum."""
+    if shift is not None:
+        a.diagonal(dim1=-2, dim2=-1).add_(shift[..., 0])
+        b.diagonal(dim1=-2, dim2=-1).add_(sign_b * shift[..., 0])
+    a, b = a.mul_(scale), b.mul_(scale)
+    batch = u.shape[:-2]
+    out = torch.baddbmm(
+        torch.bmm(a.reshape(-1, *a.shape[-2:]), u.reshape(-1, *u.shape[-2:])),
+        b.reshape(-1, *b.shape[-2:]),
+        v.reshape(-1, *v.shape[-2:]),
+    )
+    return out.reshape(*batch, *out.shape[-2:])
+
+
 class _GramDifference(torch.autograd.Function):
     """Per channel map ``||X^T X - Y^T Y||_F^2``, maps ``(B, C, H, W)`` -> ``(B, C)``; X are the ``R x K`` matrices
     of ``mode`` and the Gram matrices ``K x K``.
@@ -216,7 +234,8 @@ class _GramDifference(torch.autograd.Function):
         value = ((p * e).sum(dim=(-2, -1)) + (q * qt).sum(dim=(-2, -1))) / 2
         c_x = c_y = None
         if normalize:
-            c_x = ((p + qt) * (q + e)).sum(dim=(-2, -1), keepdim=True) / 4
+            # c_x = <P + Q^T, Q + E>/4 = (<P + E, Q> + <P, E> + <Q^T, Q>)/4, the last two being 2L (E is symmetric)
+            c_x = (((p + e) * q).sum(dim=(-2, -1), keepdim=True) + 2 * value[..., None, None]) / 4
             c_y = c_x - value[..., None, None]
         ctx.save_for_backward(s_m, d_m, p, e, q, inv_x, inv_y, c_x, c_y)
         return value
@@ -238,15 +257,13 @@ class _GramDifference(torch.autograd.Function):
                 g_y = torch.matmul(_as_matrices(y, mode), coef)
         else:
             s_m, d_m, p, e, q, inv_x, inv_y, c_x, c_y = ctx.saved_tensors
-            qt, eye = q.transpose(-2, -1), _eye_like(p)
-            shift_x = 0 if c_x is None else 2 * c_x * eye
-            shift_y = 0 if c_y is None else 2 * c_y * eye
+            qt = q.transpose(-2, -1)
             if need_x:
-                scale = g * inv_x
-                g_x = torch.matmul(scale * (p + q - shift_x), d_m) + torch.matmul(scale * (qt + e - shift_x), s_m)
+                # scale * ((P + Q - 2 c_x I) D + (Q^T + E - 2 c_x I) S)
+                g_x = _two_products(p + q, d_m, qt + e, s_m, None if c_x is None else -2 * c_x, g * inv_x)
             if need_y:
-                scale = -g * inv_y
-                g_y = torch.matmul(scale * (p - q + shift_y), d_m) + torch.matmul(scale * (qt - e - shift_y), s_m)
+                # -scale * ((P - Q + 2 c_y I) D + (Q^T - E - 2 c_y I) S)
+                g_y = _two_products(p - q, d_m, qt - e, s_m, None if c_y is None else 2 * c_y, -g * inv_y, -1)
         if mode == "rows":
             g_x = None if g_x is None else g_x.transpose(-2, -1)
             g_y = None if g_y is None else g_y.transpose(-2, -1)
@@ -328,7 +345,9 @@ def global_pool(x: Tensor, pool: str = "max") -> Tensor:
     if x.ndim == 2:
         return x
     flat = x.flatten(2)
-    return flat.amax(dim=-1) if pool == "max" else flat.mean(dim=-1)
+    # max(dim) rather than amax: its backward scatters into one position per channel (ties: the first), several
+    # times faster than amax's, which spreads the gradient over all tied positions with map-sized masks.
+    return flat.max(dim=-1).values if pool == "max" else flat.mean(dim=-1)
 
 
 def _pooled_pair(student: Tensor, teacher: Tensor, pool: str) -> tuple[Tensor, Tensor]:
@@ -680,10 +699,12 @@ def hierarchical_loss(
             layer = {}
             if lambda_map > 0:
                 layer["map"] = correlation_loss(s, t, mode=corr_mode, normalize=normalize, reduction="none")
-            if lambda_cos > 0:
-                layer["cos"] = pooled_cosine_loss(s, t, reduction="none")
-            if lambda_kl > 0:
-                layer["kl"] = temperature_kl_loss(s, t, temperature=temperature, reduction="none")
+            if lambda_cos > 0 or lambda_kl > 0:
+                s_pooled, t_pooled = global_pool(s), global_pool(t)  # Eq. 4, shared by both latent terms
+                if lambda_cos > 0:
+                    layer["cos"] = pooled_cosine_loss(s_pooled, t_pooled, reduction="none")
+                if lambda_kl > 0:
+                    layer["kl"] = temperature_kl_loss(s_pooled, t_pooled, temperature=temperature, reduction="none")
             lambdas = {"map": lambda_map, "cos": lambda_cos, "kl": lambda_kl}
             combined = torch.zeros(batch, dtype=dtype, device=device)
             for key, values in layer.items():
