@@ -15,7 +15,7 @@ Every item is a dict of tensors (``MS2Dataset.__getitem__``). Thermal preprocess
 float -> bilinear resize to ``img_size`` -> divide by ``2**14`` -> clip to the image's own 1st and 99th percentile and
 min-max to [0, 1] -> ``(x - 0.45) / 0.225`` -> the channel repeated to 3. The left RGB image, resized to the same
 ``img_size``, is normalized with ImageNet mean/std for the DINOv3 teacher; the luminance confidence of the paper
-(Eq. 7-10) is computed from the same resized image before normalization.
+(Eq. 8-11) is computed from the same resized image before normalization.
 
 Only numpy, torch and Pillow are needed.
 

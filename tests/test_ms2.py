@@ -124,7 +124,7 @@ def _nearest_reference(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 
 def _confidence_reference(rgb: np.ndarray) -> float:
-    """Paper Eq. 7-10 with the contrast divided by 0.5 (DESIGN.md, contrast_norm="max")."""
+    """Paper Eq. 8-11 with the contrast divided by 0.5 (DESIGN.md, contrast_norm="max")."""
     y = (0.2126 * rgb[0] + 0.7152 * rgb[1] + 0.0722 * rgb[2]) / 255.0
     return (y.mean() + y.std() / 0.5) / 2
 

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
-from . import functional
+from . import functional, metrics
+from .features import FeatureTap
 from .functional import SupervisionOutput
 from .losses import CorrelationLoss, PooledCosineLoss, TemperatureKLLoss
+from .supervision import HierarchicalSupervision
 from .verification import LuminanceConfidence
 
 __version__ = "0.1.0"
@@ -12,9 +14,12 @@ __version__ = "0.1.0"
 __all__ = [
     "__version__",
     "functional",
+    "metrics",
     "CorrelationLoss",
     "PooledCosineLoss",
     "TemperatureKLLoss",
     "LuminanceConfidence",
+    "FeatureTap",
+    "HierarchicalSupervision",
     "SupervisionOutput",
 ]

@@ -1,0 +1,527 @@
+"""FeatureTap: read the patch-token maps of a vision encoder's blocks with forward hooks, paper Eq. 1.
+
+The paper supervises every encoder layer: the output tokens of block ``l`` lose their class and register tokens
+and are reshaped to a ``(C, H, W)`` map (Eq. 1). :class:`FeatureTap` does that for an encoder that a training loop
+already runs: it hooks the blocks, so the model's own forward (``model(x)``, ``forward_features``,
+``forward_intermediates``, ``get_intermediate_layers``...) is all it takes, and nothing about the model changes.
+
+How it works (and why):
+
+- *Blocks* are found without configuration: an explicit ``blocks=``; else Hugging Face models (a ``config`` with
+  ``num_hidden_layers``): the first ``nn.ModuleList`` of that length, because its attribute path differs across
+  models and transformers versions (``encoder.layer``, ``model.layer``); else the ``blocks`` container of timm
+  ``VisionTransformer``/``Eva`` and of facebookresearch/dinov3 ``DinoVisionTransformer``.
+- *Prefix tokens* (class + registers) come from the model: timm ``num_prefix_tokens`` (5 for the DINOv3 ``Eva``
+  models, 1 + 4 for ``*_reg4_*``), dinov3 ``1 + n_storage_tokens``, HF ``1 + config.num_register_tokens``; else
+  ``prefix_tokens=``; else the count beyond the patch grid.
+- *The grid* comes from the spatial size of the image entering the patch embedding (a forward pre-hook on
+  ``patch_embed`` / ``embeddings``, or on the model when it has neither) and the patch size, and is checked against
+  the token count; ``floor`` and, for dynamically padded inputs, ``ceil`` of ``size / patch`` are tried. A 256 x 640
+  input to a /16 model gives a 16 x 40 grid.
+- A capture starts when the patch embedding runs and collects each hooked block's output by reference (no copy,
+  no work in the hook: the autograd graph keeps these tensors anyway). Conversion to maps happens in :meth:`pop`.
+  Several forwards before one :meth:`pop` are concatenated along the batch, in order.
+- Hooks that fire during the backward pass (the recompute of activation checkpointing) are ignored, so nothing
+  is stored twice; with ``grad_only=True`` forwards run without grad (validation under ``torch.no_grad()``) are
+  not captured; with ``enabled=False`` nothing is captured outside :meth:`capturing`.
+- Block outputs that are tuples (older transformers layers) give their first element; lists (dinov3's multi-crop
+  path, one tensor per crop) give one map per crop, concatenated along the batch; 4-D outputs (CNN stages) pass
+  through as they are (assumed ``(B, C, H, W)``).
+
+A block output modified in place after it was captured, a block run twice in one forward, or a forward that
+stopped before a requested block raises an error at :meth:`pop` instead of returning wrong maps.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from .functional import _is_compiling, tokens_to_map
+
+__all__ = ["FeatureTap", "unwrap_model"]
+
+
+def unwrap_model(model: nn.Module) -> nn.Module:
+    """The module under ``DistributedDataParallel``/``DataParallel`` (``.module``) and ``torch.compile``
+    (``._orig_mod``) wrappers, however they are nested.
+
+    Example:
+        >>> net = nn.Linear(2, 2)
+        >>> unwrap_model(torch.nn.DataParallel(net)) is net
+        True
+    """
+    if not isinstance(model, nn.Module):
+        raise TypeError(f"expected an nn.Module, got {type(model).__name__}")
+    while True:
+        if isinstance(model, (nn.parallel.DistributedDataParallel, nn.DataParallel)):
+            model = model.module
+        elif isinstance(getattr(model, "_orig_mod", None), nn.Module):
+            model = model._orig_mod
+        else:
+            return model
+
+
+def _in_backward() -> bool:
+    """True while the autograd engine runs a backward pass (activation-checkpoint recomputation happens there)."""
+    if _is_compiling():
+        return False
+    return torch._C._current_graph_task_id() != -1
+
+
+def _pair(value: Any, name: str) -> tuple[int, int]:
+    if isinstance(value, int) and not isinstance(value, bool):
+        value = (value, value)
+    if (
+        isinstance(value, Sequence)
+        and len(value) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value)
+    ):
+        return int(value[0]), int(value[1])
+    raise ValueError(f"{name} must be a positive int or a pair of positive ints, got {value!r}")
+
+
+def _hf_config(model: nn.Module) -> Any | None:
+    config = getattr(model, "config", None)
+    return config if isinstance(getattr(config, "num_hidden_layers", None), int) else None
+
+
+def _find_blocks(model: nn.Module, blocks: Any) -> tuple[list[nn.Module], str]:
+    """The encoder's blocks in execution order and the name of the rule that found them."""
+    if blocks is not None:
+        if isinstance(blocks, str):
+            try:
+                blocks = model.get_submodule(blocks)
+            except AttributeError as error:
+                raise ValueError(f"blocks={blocks!r} is not a submodule path of {type(model).__name__}") from error
+        if isinstance(blocks, nn.Module) and not isinstance(blocks, (nn.ModuleList, nn.Sequential)):
+            raise TypeError(
+                f"blocks must be an nn.ModuleList/nn.Sequential, a list of modules or a path, got "
+                f"{type(blocks).__name__}"
+            )
+        found = list(blocks)
+        if not found or not all(isinstance(b, nn.Module) for b in found):
+            raise TypeError("blocks must be a non-empty sequence of nn.Module")
+        return found, "explicit"
+    config = _hf_config(model)
+    if config is not None:
+        depth = config.num_hidden_layers
+        for _, module in model.named_modules():
+            if isinstance(module, nn.ModuleList) and len(module) == depth:
+                return list(module), "huggingface"
+        raise ValueError(
+            f"{type(model).__name__} has config.num_hidden_layers = {depth} but no nn.ModuleList of that length; "
+            "pass blocks= (the list of transformer layers)"
+        )
+    container = getattr(model, "blocks", None)
+    if isinstance(container, (nn.ModuleList, nn.Sequential)) and len(container) > 0:
+        kind = (
+            "dinov3"
+            if hasattr(model, "n_storage_tokens")
+            else ("timm" if hasattr(model, "num_prefix_tokens") else "blocks")
+        )
+        return list(container), kind
+    raise ValueError(
+        f"cannot find the blocks of {type(model).__name__}: expected a timm/dinov3 ViT (a `blocks` ModuleList) or a "
+        "Hugging Face model (a ModuleList of config.num_hidden_layers layers); pass blocks= (a ModuleList, a list "
+        "of modules, or a submodule path such as 'encoder.layers')"
+    )
+
+
+def _find_prefix_tokens(model: nn.Module) -> int | None:
+    value = getattr(model, "num_prefix_tokens", None)  # timm VisionTransformer / Eva
+    if isinstance(value, int):
+        return value
+    value = getattr(model, "n_storage_tokens", None)  # facebookresearch/dinov3: class token + storage tokens
+    if isinstance(value, int):
+        return 1 + value
+    config = _hf_config(model)
+    if config is not None:  # HF Dinov2 / Dinov2WithRegisters / DINOv3ViT: class token + registers
+        return 1 + int(getattr(config, "num_register_tokens", 0) or 0)
+    return None
+
+
+def _find_patch_size(model: nn.Module) -> tuple[int, int] | None:
+    candidates = (
+        getattr(getattr(model, "patch_embed", None), "patch_size", None),
+        getattr(model, "patch_size", None),
+        getattr(getattr(model, "config", None), "patch_size", None),
+    )
+    for value in candidates:
+        if value is not None and not isinstance(value, nn.Module):
+            return _pair(tuple(value) if isinstance(value, Sequence) else value, "the model's patch size")
+    return None
+
+
+def _find_width(model: nn.Module) -> int | None:
+    for value in (
+        getattr(model, "embed_dim", None),
+        getattr(model, "num_features", None),
+        getattr(getattr(model, "config", None), "hidden_size", None),
+    ):
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    return None
+
+
+def _find_norm(model: nn.Module) -> nn.Module | None:
+    for name in ("norm", "layernorm"):  # timm, dinov3, HF DINOv3ViT: `norm`; HF Dinov2: `layernorm`
+        module = getattr(model, name, None)
+        if isinstance(module, nn.Module):
+            return module
+    return None
+
+
+def _find_input_module(model: nn.Module) -> nn.Module:
+    """The module whose input is the image: the patch embedding, so that every entry point of the model
+    (``forward``, ``forward_intermediates``, ``get_intermediate_layers``) is seen; else the model itself."""
+    for name in ("patch_embed", "embeddings"):
+        module = getattr(model, name, None)
+        if isinstance(module, nn.Module):
+            return module
+    return model
+
+
+def _image_sizes(args: tuple, kwargs: dict) -> list[tuple[int, int]]:
+    """Spatial sizes of the (B, C, H, W) image(s) in a call: the first 4-D tensor, or a list of them."""
+    for value in (*args, *kwargs.values()):
+        if isinstance(value, Tensor) and value.ndim == 4:
+            return [(int(value.shape[-2]), int(value.shape[-1]))]
+        if isinstance(value, (list, tuple)) and value and all(isinstance(v, Tensor) and v.ndim == 4 for v in value):
+            return [(int(v.shape[-2]), int(v.shape[-1])) for v in value]
+    return []
+
+
+def _tensors_of(output: Any) -> list[Tensor]:
+    if isinstance(output, Tensor):
+        return [output]
+    if isinstance(output, (list, tuple)):
+        return [t for t in output if isinstance(t, Tensor)]
+    return []
+
+
+class FeatureTap:
+    """Forward hooks that capture the patch-token maps of chosen blocks of a ViT (or the maps of CNN stages).
+
+    Detects timm ``VisionTransformer`` (incl. ``*_reg4_*``) and ``Eva`` (``vit_*_patch16_dinov3*``), Hugging Face
+    ``Dinov2Model``/``Dinov2WithRegistersModel``/``DINOv3ViTModel``, facebookresearch/dinov3
+    ``DinoVisionTransformer``, and any module with a ``blocks`` ModuleList; ``DistributedDataParallel`` and
+    ``torch.compile`` wrappers are unwrapped (the hooks go on the wrapped module, so calls through the wrapper are
+    captured). See the module docstring for the rules. The tap is not an ``nn.Module``: it owns no parameters and
+    never registers the model.
+
+    Args:
+        model: the encoder.
+        layers: block indices to capture, in the order the maps are returned; negative indices count from the end;
+            duplicates are allowed. Default: every block.
+        blocks: the encoder's blocks, when they cannot be found: an ``nn.ModuleList``/``nn.Sequential``, a list of
+            modules, or a submodule path such as ``"encoder.layers"``.
+        prefix_tokens: number of class/register tokens in front of the patch tokens (default: from the model).
+        patch_size: int or (h, w) (default: from the model).
+        norm: apply the model's final norm (``norm``/``layernorm``) to each captured layer, as DINOv3's
+            ``get_intermediate_layers`` does by default; ``False`` gives the raw block outputs.
+        grad_only: capture only forwards run with grad enabled (nothing under ``torch.no_grad()`` or
+            ``torch.inference_mode()``).
+        enabled: capture at all; ``False`` captures only inside ``with tap.capturing():``.
+
+    Attributes:
+        model: the unwrapped model; ``blocks``; ``layers``: the non-negative indices; ``depth``: number of blocks;
+        ``prefix_tokens``; ``patch_size``; ``width``: channel count read from the model (``embed_dim``,
+        ``num_features`` or ``config.hidden_size``), or None; ``kind``: which detection rule applied.
+
+    Shape:
+        - :meth:`pop` returns ``len(layers)`` tensors :math:`(B, C, H, W)`, :math:`B` summed over the forwards
+          captured since the last :meth:`pop`.
+
+    Example:
+        >>> import timm
+        >>> vit = timm.create_model("vit_small_patch16_dinov3", pretrained=False, depth=2, embed_dim=32, num_heads=2)
+        >>> tap = FeatureTap(vit, layers=[0, -1])
+        >>> _ = vit(torch.randn(2, 3, 32, 64))
+        >>> [tuple(m.shape) for m in tap.pop()]
+        [(2, 32, 2, 4), (2, 32, 2, 4)]
+        >>> tap.remove()
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        layers: Sequence[int] | None = None,
+        *,
+        blocks: nn.Module | Sequence[nn.Module] | str | None = None,
+        prefix_tokens: int | None = None,
+        patch_size: int | tuple[int, int] | None = None,
+        norm: bool = False,
+        grad_only: bool = False,
+        enabled: bool = True,
+    ) -> None:
+        self.model = unwrap_model(model)
+        found, self.kind = _find_blocks(self.model, blocks)
+        self.blocks: tuple[nn.Module, ...] = tuple(found)
+        self.depth = len(self.blocks)
+        self.layers: tuple[int, ...] = self._normalize_layers(layers)
+        if prefix_tokens is not None and (
+            isinstance(prefix_tokens, bool) or not isinstance(prefix_tokens, int) or prefix_tokens < 0
+        ):
+            raise ValueError(f"prefix_tokens must be a non-negative int or None, got {prefix_tokens!r}")
+        self.prefix_tokens = prefix_tokens if prefix_tokens is not None else _find_prefix_tokens(self.model)
+        self.patch_size = _pair(patch_size, "patch_size") if patch_size is not None else _find_patch_size(self.model)
+        self.width = _find_width(self.model)
+        self.norm = bool(norm)
+        self._norm_module = _find_norm(self.model) if self.norm else None
+        if self.norm and self._norm_module is None:
+            raise ValueError(f"norm=True but {type(self.model).__name__} has no final norm (`norm` or `layernorm`)")
+        self.grad_only = bool(grad_only)
+        self.enabled = bool(enabled)
+
+        self._records: list[dict] = []
+        self._current: dict | None = None
+        self._orphans = 0
+        self._handles: list[Any] = []
+        self._input_module = _find_input_module(self.model)
+        self._handles.append(self._input_module.register_forward_pre_hook(self._on_input, with_kwargs=True))
+        for position in sorted(set(self.layers)):
+            self._handles.append(self.blocks[position].register_forward_hook(self._block_hook(position)))
+
+    # ---------------------------------------------------------------------------------------------------------------
+    def _normalize_layers(self, layers: Sequence[int] | None) -> tuple[int, ...]:
+        if layers is None:
+            return tuple(range(self.depth))
+        if isinstance(layers, (int, str)) or not isinstance(layers, Sequence):
+            raise TypeError(f"layers must be a sequence of block indices (e.g. [-1]) or None, got {layers!r}")
+        if len(layers) == 0:
+            raise ValueError("layers must not be empty (None means every block)")
+        out = []
+        for index in layers:
+            if isinstance(index, bool) or not isinstance(index, int):
+                raise TypeError(f"layer indices must be ints, got {index!r}")
+            if not -self.depth <= index < self.depth:
+                raise ValueError(
+                    f"layer index {index} is out of range for {type(self.model).__name__} with {self.depth} blocks: "
+                    f"valid indices are {-self.depth}..{self.depth - 1}"
+                )
+            out.append(index % self.depth)
+        return tuple(out)
+
+    def _active(self) -> bool:
+        if not self.enabled or (self.grad_only and not torch.is_grad_enabled()):
+            return False
+        return not _in_backward()
+
+    def _on_input(self, module: nn.Module, args: tuple, kwargs: dict) -> None:
+        if not self._active():
+            # A forward we must not capture (e.g. under no_grad): its blocks must not land in an older record.
+            self._current = None
+            return
+        sizes = _image_sizes(args, kwargs)
+        current = self._current
+        if current is not None and not current["outputs"]:
+            # The embedding runs once per crop before any block (dinov3 multi-crop lists): same forward.
+            current["sizes"].extend(sizes)
+            return
+        current = {"sizes": list(sizes), "outputs": {}, "versions": {}, "repeated": []}
+        self._records.append(current)
+        self._current = current
+
+    def _block_hook(self, position: int):
+        def hook(module: nn.Module, args: tuple, output: Any) -> None:
+            current = self._current
+            if current is None or not self._active():
+                if current is None and self._active():
+                    self._orphans += 1  # explained by pop() if nothing else was captured
+                return
+            if position in current["outputs"]:
+                current["repeated"].append(position)
+                return
+            current["outputs"][position] = output
+            if not _is_compiling():
+                current["versions"][position] = [t._version for t in _tensors_of(output)]
+
+        return hook
+
+    # ---------------------------------------------------------------------------------------------------------------
+    @property
+    def pending(self) -> int:
+        """Number of forwards captured since the last :meth:`pop` / :meth:`clear`."""
+        return len(self._records)
+
+    def clear(self) -> None:
+        """Drop everything captured so far."""
+        self._records = []
+        self._current = None
+        self._orphans = 0
+
+    @contextmanager
+    def capturing(self) -> Iterator[FeatureTap]:
+        """Capture inside this block even when the tap was created with ``enabled=False``."""
+        previous = self.enabled
+        self.enabled = True
+        try:
+            yield self
+        finally:
+            self.enabled = previous
+
+    def pop(self) -> list[Tensor]:
+        """The captured maps, one ``(B, C, H, W)`` tensor per entry of ``layers``, forwards concatenated along the
+        batch; then forgets them.
+
+        Raises:
+            RuntimeError: nothing was captured, a forward did not run every requested block, a block ran twice in
+                one forward, or a captured output was modified in place afterwards.
+            ValueError: tokens that do not fit the input's patch grid, or forwards with different grids.
+        """
+        records, orphans = self._records, self._orphans
+        self.clear()
+        if not records:
+            hint = " with grad enabled (forwards under torch.no_grad() are not captured)" if self.grad_only else ""
+            if orphans:
+                hint += (
+                    f". Its blocks did run ({orphans} calls) but no image entered "
+                    f"{type(self._input_module).__name__} with capture enabled, which is where a capture starts: "
+                    "do not run the patch embedding under no_grad, and do not call the blocks directly"
+                )
+            raise RuntimeError(
+                f"FeatureTap on {type(self.model).__name__} captured nothing: run the model on an image first{hint}"
+            )
+        per_record = [self._record_maps(number, record) for number, record in enumerate(records)]
+        if len(per_record) == 1:
+            return per_record[0]
+        maps = []
+        for slot, position in enumerate(self.layers):
+            shapes = {tuple(r[slot].shape[1:]) for r in per_record}
+            if len(shapes) > 1:
+                raise ValueError(
+                    f"block {position}: the {len(records)} forwards captured since the last pop() give maps of "
+                    f"different shapes {sorted(shapes)}; they can only be concatenated along the batch when the "
+                    "inputs have the same size"
+                )
+            maps.append(torch.cat([r[slot] for r in per_record]))
+        return maps
+
+    def _record_maps(self, number: int, record: dict) -> list[Tensor]:
+        outputs = record["outputs"]
+        where = f"forward #{number + 1} since the last pop()"
+        if record["repeated"]:
+            raise RuntimeError(
+                f"{where} ran block(s) {sorted(set(record['repeated']))} more than once; FeatureTap expects each "
+                "block to run once per forward (call the model once per input instead of reusing blocks)"
+            )
+        missing = sorted(set(self.layers) - set(outputs))
+        if missing:
+            raise RuntimeError(
+                f"{where} did not capture block(s) {missing} of {type(self.model).__name__} (captured "
+                f"{sorted(outputs)}): the forward stopped early, raised, or ran those blocks without grad. "
+                "Reentrant activation checkpointing (use_reentrant=True) runs blocks under no_grad; use "
+                "use_reentrant=False, or capture fewer layers"
+            )
+        for position, versions in record["versions"].items():
+            now = [t._version for t in _tensors_of(outputs[position])]
+            if now != versions:
+                raise RuntimeError(
+                    f"the output of block {position} was modified in place after FeatureTap captured it ({where}); "
+                    "the captured map would be wrong. Avoid in-place ops on block outputs (e.g. x += ...)"
+                )
+        converted: dict[int, Tensor] = {}
+        for position in set(self.layers):
+            converted[position] = self._to_map(position, outputs[position], record["sizes"])
+        return [converted[position] for position in self.layers]
+
+    def _to_map(self, position: int, output: Any, sizes: list[tuple[int, int]]) -> Tensor:
+        if isinstance(output, list):  # dinov3 list path: one tensor per crop
+            crops = output
+            if not all(isinstance(t, Tensor) for t in crops):
+                raise ValueError(f"block {position} returned a list that is not all tensors")
+            crop_sizes = sizes[-len(crops) :] if len(sizes) >= len(crops) else [None] * len(crops)
+        elif isinstance(output, tuple):  # older transformers layers: (hidden_states, attentions, ...)
+            if not output or not isinstance(output[0], Tensor):
+                raise ValueError(f"block {position} returned a tuple whose first element is not a tensor")
+            crops, crop_sizes = [output[0]], [sizes[-1] if sizes else None]
+        elif isinstance(output, Tensor):
+            crops, crop_sizes = [output], [sizes[-1] if sizes else None]
+        else:
+            raise ValueError(
+                f"block {position} returned {type(output).__name__}; FeatureTap understands a tensor, a tuple whose "
+                "first element is the hidden states, or a list of tensors"
+            )
+        maps = [self._tensor_to_map(position, t, size) for t, size in zip(crops, crop_sizes, strict=True)]
+        if len(maps) == 1:
+            return maps[0]
+        if len({tuple(m.shape[1:]) for m in maps}) > 1:
+            raise ValueError(
+                f"block {position} processed {len(maps)} crops of different sizes in one forward; call the model "
+                "once per crop size"
+            )
+        return torch.cat(maps)
+
+    def _tensor_to_map(self, position: int, tokens: Tensor, size: tuple[int, int] | None) -> Tensor:
+        if tokens.ndim == 4:
+            if self.norm:
+                raise ValueError(f"norm=True applies to tokens, but block {position} returned a 4-D map")
+            return tokens
+        if tokens.ndim != 3:
+            raise ValueError(
+                f"block {position} returned a {tokens.ndim}-D tensor {tuple(tokens.shape)}; expected tokens "
+                "(B, N, C) or a map (B, C, H, W)"
+            )
+        if size is None:
+            raise ValueError(
+                f"cannot reshape the tokens of block {position}: no (B, C, H, W) image reached "
+                f"{type(self._input_module).__name__}, so the grid is unknown"
+            )
+        if self.patch_size is None:
+            raise ValueError(
+                f"cannot reshape the tokens of block {position}: the patch size of {type(self.model).__name__} is "
+                "unknown; pass patch_size="
+            )
+        grid, prefix = self._grid(position, tokens.shape[1], size)
+        if self._norm_module is not None:
+            tokens = self._norm_module(tokens[:, prefix:])
+            prefix = 0
+        return tokens_to_map(tokens, grid, prefix_tokens=prefix)
+
+    def _grid(self, position: int, count: int, size: tuple[int, int]) -> tuple[tuple[int, int], int]:
+        (height, width), (ph, pw) = size, self.patch_size
+        floor = (height // ph, width // pw)
+        ceil = (math.ceil(height / ph), math.ceil(width / pw))  # dynamic padding (timm dynamic_img_pad)
+        for grid in dict.fromkeys((floor, ceil)):
+            if grid[0] <= 0 or grid[1] <= 0:
+                continue
+            prefix = self.prefix_tokens if self.prefix_tokens is not None else count - grid[0] * grid[1]
+            if prefix >= 0 and prefix + grid[0] * grid[1] == count:
+                return grid, prefix
+        expected = "?" if self.prefix_tokens is None else f"{self.prefix_tokens} + {floor[0]}*{floor[1]}"
+        raise ValueError(
+            f"block {position} output {count} tokens, but a {height}x{width} input with patch size {ph}x{pw} gives a "
+            f"{floor[0]}x{floor[1]} grid ({expected} tokens with the prefix); pass the right patch_size= / "
+            "prefix_tokens=, or disable token dropping (patch dropout) for distillation"
+        )
+
+    # ---------------------------------------------------------------------------------------------------------------
+    def remove(self) -> None:
+        """Take every hook off the model and drop the captures; the model is exactly as before."""
+        for handle in self._handles:
+            handle.remove()
+        self._handles = []
+        self.clear()
+
+    @property
+    def removed(self) -> bool:
+        return not self._handles
+
+    def __enter__(self) -> FeatureTap:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.remove()
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}({type(self.model).__name__}, kind={self.kind!r}, layers={list(self.layers)}, "
+            f"prefix_tokens={self.prefix_tokens}, patch_size={self.patch_size}, norm={self.norm}, "
+            f"grad_only={self.grad_only}, enabled={self.enabled})"
+        )
