@@ -596,6 +596,20 @@ def _check_lambda(value: float, name: str) -> None:
         raise ValueError(f"{name} must be a non-negative finite number, got {value!r}")
 
 
+def _check_loss_options(
+    verification: str | None, corr_mode: str, temperature: float, lambda_map: float, lambda_cos: float, lambda_kl: float
+) -> str | None:
+    """Validate the options of :func:`hierarchical_loss`; returns ``verification`` with ``"none"`` read as None."""
+    if verification == "none":
+        verification = None
+    _check_choice(verification, VERIFICATIONS, "verification")
+    _check_choice(corr_mode, CORRELATION_MODES, "corr_mode")
+    _check_temperature(temperature)
+    for value, name in ((lambda_map, "lambda_map"), (lambda_cos, "lambda_cos"), (lambda_kl, "lambda_kl")):
+        _check_lambda(value, name)
+    return verification
+
+
 def hierarchical_loss(
     student_maps: Sequence[Tensor],
     teacher_maps: Sequence[Tensor],
@@ -648,13 +662,7 @@ def hierarchical_loss(
         >>> out.loss.backward(); out.per_layer.shape
         torch.Size([3])
     """
-    if verification == "none":
-        verification = None
-    _check_choice(verification, VERIFICATIONS, "verification")
-    _check_choice(corr_mode, CORRELATION_MODES, "corr_mode")
-    _check_temperature(temperature)
-    for value, name in ((lambda_map, "lambda_map"), (lambda_cos, "lambda_cos"), (lambda_kl, "lambda_kl")):
-        _check_lambda(value, name)
+    verification = _check_loss_options(verification, corr_mode, temperature, lambda_map, lambda_cos, lambda_kl)
     if isinstance(student_maps, Tensor) or isinstance(teacher_maps, Tensor):
         raise ValueError("student_maps and teacher_maps must be sequences of (B, C, H, W) tensors, one per layer")
     student_maps, teacher_maps = list(student_maps), list(teacher_maps)

@@ -32,15 +32,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .features import FeatureTap, _find_blocks, unwrap_model
-from .functional import (
-    CORRELATION_MODES,
-    VERIFICATIONS,
-    SupervisionOutput,
-    _check_choice,
-    _check_lambda,
-    _check_temperature,
-    hierarchical_loss,
-)
+from .functional import SupervisionOutput, _check_loss_options, hierarchical_loss
 from .verification import LuminanceConfidence
 
 __all__ = ["HierarchicalSupervision", "SupervisionOutput", "spaced_layers"]
@@ -172,13 +164,7 @@ class HierarchicalSupervision(nn.Module):
         teacher_options: Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
-        if verification == "none":
-            verification = None
-        _check_choice(verification, VERIFICATIONS, "verification")
-        _check_choice(corr_mode, CORRELATION_MODES, "corr_mode")
-        _check_temperature(temperature)
-        for value, name in ((lambda_map, "lambda_map"), (lambda_cos, "lambda_cos"), (lambda_kl, "lambda_kl")):
-            _check_lambda(value, name)
+        verification = _check_loss_options(verification, corr_mode, temperature, lambda_map, lambda_cos, lambda_kl)
         self.loss_options = dict(
             lambda_map=lambda_map,
             lambda_cos=lambda_cos,
