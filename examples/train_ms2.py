@@ -1,0 +1,1318 @@
+"""Train and evaluate RGB-HS (and its MSCRF baselines) on MS^2: one command for mono and stereo, train and eval.
+
+The thermal student is the MSCRF-style network of ``examples/mscrf.py`` (a timm DINOv3 ViT encoder, NeWCRF
+decoder); the frozen RGB teacher is a timm ViT of the same family, and ``HierarchicalSupervision`` aligns every
+student block with the teacher on the paired RGB image (paper Sec. 3). ``--no-distill`` trains the MSCRF + DINOv3
+baseline (paper Table 3). Protocol, defaults and every choice: ``docs/ms2.md``.
+
+Quick start (no dataset needed; 2 CPU cores, a few minutes, random weights)::
+
+    python examples/train_ms2.py --synthetic                  # RGB-HS (Mono) on a synthetic MS^2 tree
+    python examples/train_ms2.py --synthetic --mode stereo    # RGB-HS (Stereo)
+
+On MS^2 (paper Table 1, with DINOv3 ViT-B/16 weights in local files)::
+
+    python examples/train_ms2.py --data-root /data/MS2 --weights dinov3_vitb16.pth \\
+        --teacher-weights dinov3_vitb16.pth --output-dir runs/rgbhs_mono
+    python examples/train_ms2.py --data-root /data/MS2 --eval-only --checkpoint runs/rgbhs_mono/student.pt
+
+Several GPUs: ``torchrun --nproc_per_node 4 examples/train_ms2.py ...`` (``--batch-size`` is per process).
+
+Writes to ``--output-dir``: ``last.pt`` and ``best.pt`` (model, wrapper, optimizer, scheduler, scaler, epoch, step,
+RNG states; best = lowest val AbsRel), ``student.pt`` (the best thermal model alone), ``metrics.json`` (test_day,
+test_night, test_rainy, avg), ``log.jsonl``, ``tensorboard/`` (when tensorboard is installed), ``vis/*.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import random
+import shutil
+import sys
+import tempfile
+import time
+import warnings
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+if __name__ == "__main__":
+    # GNU OpenMP threads spin for a long time before they sleep: on 2 cores with one other busy process a training
+    # step of the synthetic run took 4-80x longer (measured). A short spin keeps the quiet-machine speed within
+    # ~5-10 % and the contended one within ~2x. Set before torch loads libgomp; an explicit setting wins.
+    os.environ.setdefault("GOMP_SPINCOUNT", "1000")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.distributed as dist  # noqa: E402
+from torch import Tensor, nn  # noqa: E402
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler  # noqa: E402
+
+_EXAMPLES = str(Path(__file__).resolve().parent)
+if _EXAMPLES not in sys.path:  # the sibling example modules, when run as a script or imported from the tests
+    sys.path.insert(0, _EXAMPLES)
+
+from ms2 import MS2Dataset  # noqa: E402
+from mscrf import (  # noqa: E402
+    MSCRFConfig,
+    build_encoder,
+    build_mscrf,
+    depth_to_disparity,
+    load_encoder_weights,
+    mono_stereo_loss,
+    silog_loss,
+)
+
+from thermo_distill.metrics import MetricAccumulator  # noqa: E402
+from thermo_distill.supervision import HierarchicalSupervision  # noqa: E402
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "SYNTHETIC_CONFIG",
+    "TEST_SPLITS",
+    "build_parser",
+    "format_table",
+    "load_checkpoint",
+    "main",
+    "profile_thermal_model",
+    "resolve_args",
+]
+
+CHECKPOINT_FORMAT = "thermo_distill/train_ms2"
+CHECKPOINT_VERSION = 1
+TEST_SPLITS = (("test_day", "Day"), ("test_night", "Night"), ("test_rainy", "Rain"))
+VERIFICATION_CHOICES = ("weight", "scale_student", "scale_teacher", "none")
+METRIC_MAX_DISP = 192.0  # the MSCRF stereo test: disparity metrics over 0 < gt < 192
+
+# Defaults of the flags that --synthetic, --resume or a checkpoint can change (None in the parser = not given).
+# MSCRF: 30 epochs x batch 6 (mono), 40 epochs x batch 4 (stereo), at most 5000 batches an epoch, 256 x 640.
+REAL_DEFAULTS: dict[str, Any] = {
+    "backbone": "vit_base_patch16_dinov3",
+    "preset": None,  # from the backbone name: vit_s / vit_b / vit_l
+    "encoder_kwargs": None,
+    "img_size": (256, 640),
+    "epochs": {"mono": 30, "stereo": 40},
+    "batch_size": {"mono": 6, "stereo": 4},
+    "lr": 1e-4,
+    "max_steps": 5000,
+    "workers": min(4, os.cpu_count() or 1),
+    "log_every": 10,
+    "max_disp": 192,
+}
+# What --synthetic picks: a network of the same structure sized for 2 CPU cores (about 5 minutes with the data).
+SYNTHETIC_CONFIG: dict[str, Any] = {
+    "backbone": "vit_small_patch16_dinov3",
+    "preset": "tiny",  # mscrf.PRESETS["tiny"]: a 4-block 64-wide ViT, decoder dims 64/64/32/32
+    "encoder_kwargs": None,  # the preset's {"embed_dim": 64, "depth": 4, "num_heads": 2}
+    "img_size": (64, 160),
+    "epochs": {"mono": 20, "stereo": 20},  # two cosine cycles of T_0 = 10 epochs
+    "batch_size": {"mono": 8, "stereo": 8},
+    "lr": 5e-4,  # a from-scratch 0.6 M-parameter network learns too slowly at 1e-4 in a few hundred steps
+    "max_steps": 40,  # = the whole synthetic train split (320 images) at batch 8
+    "workers": 0,  # the images are tiny: worker processes would cost more than they save on 2 cores
+    "log_every": 5,
+    "max_disp": 64,  # at 160 px wide the true disparities are <= 15 px; 192 would waste 3/4 of the bins
+}
+# The synthetic tree --synthetic writes (frames per sequence; the reader keeps every 3rd val, every 10th test frame).
+SYNTHETIC_FRAMES = {"train": 40, "val": 12, "test_day": 40, "test_night": 40, "test_rainy": 40}
+SYNTHETIC_MARKER = "synthetic_ms2.json"
+
+# Flags a resumed run or an evaluated checkpoint restores when they are not given again.
+_RESTORED = (
+    "mode",
+    "backbone",
+    "teacher_backbone",
+    "preset",
+    "encoder_kwargs",
+    "teacher_kwargs",
+    "img_size",
+    "epochs",
+    "batch_size",
+    "lr",
+    "weight_decay",
+    "max_steps",
+    "workers",
+    "log_every",
+    "lambda_map",
+    "lambda_cos",
+    "lambda_kl",
+    "temperature",
+    "verification",
+    "align_layers",
+    "no_distill",
+    "no_map",
+    "no_latent",
+    "median_scaling",
+    "depth_folder",
+    "amp",
+    "seed",
+    "synthetic",
+    "max_disp",
+    "teacher_weights",
+    "pretrained",
+    "num_vis",
+)
+_SETTINGS = ("mode", "img_size", "depth_folder", "median_scaling", "seed", "synthetic")  # what student.pt keeps
+
+
+# ======================================================================================================================
+# command line
+# ======================================================================================================================
+def build_parser() -> argparse.ArgumentParser:
+    """The command line; every flag whose default depends on --synthetic/--mode/--resume parses to None."""
+    p = argparse.ArgumentParser(
+        prog="train_ms2.py",
+        description="Train / evaluate RGB-HS (thermal depth with hierarchical supervision from an RGB teacher) "
+        "and its MSCRF baselines on MS^2, mono or stereo. Defaults in [brackets]; see docs/ms2.md.",
+    )
+    g = p.add_argument_group("data")
+    g.add_argument("--data-root", type=Path, default=None, help="MS^2 root (split files, sync_data/, proj_depth/)")
+    g.add_argument(
+        "--synthetic",
+        action="store_true",
+        default=None,
+        help="write a synthetic MS^2 tree (under --data-root, else a temporary folder) and pick a CPU-sized "
+        "configuration that explicit flags override",
+    )
+    g.add_argument("--depth-folder", default=None, help="ground-truth folder under proj_depth/<seq>/thr/")
+    g.add_argument("--img-size", type=int, nargs=2, default=None, metavar=("H", "W"), help="input size [256 640]")
+    g.add_argument("--workers", type=int, default=None, help="DataLoader workers per process [min(4, CPUs)]")
+    g = p.add_argument_group("model")
+    g.add_argument("--mode", choices=("mono", "stereo"), default=None, help="mono or stereo network [mono]")
+    g.add_argument("--backbone", default=None, help="timm encoder of the thermal student [vit_base_patch16_dinov3]")
+    g.add_argument("--teacher-backbone", default=None, help="timm encoder of the RGB teacher [= --backbone]")
+    g.add_argument(
+        "--preset",
+        choices=("vit_s", "vit_b", "vit_l", "tiny"),
+        default=None,
+        help="MSCRF decoder/encoder preset of examples/mscrf.py [from --backbone]",
+    )
+    g.add_argument(
+        "--encoder-kwargs",
+        type=json.loads,
+        default=None,
+        help="JSON dict of extra timm.create_model arguments of the student encoder (and of the teacher when it is "
+        'the same model), e.g. \'{"embed_dim": 96, "depth": 6, "num_heads": 3}\'',
+    )
+    g.add_argument(
+        "--teacher-kwargs",
+        type=json.loads,
+        default=None,
+        help="JSON dict of extra timm.create_model arguments of the teacher [the student's when the same model]",
+    )
+    g.add_argument("--weights", type=Path, default=None, help="local checkpoint of the student encoder")
+    g.add_argument("--teacher-weights", type=Path, default=None, help="local checkpoint of the teacher encoder")
+    g.add_argument(
+        "--pretrained",
+        action="store_true",
+        default=None,
+        help="let timm download pretrained weights for an encoder without a weights file (needs a network)",
+    )
+    g.add_argument(
+        "--max-disp", type=int, default=None, help="stereo: largest disparity of the network [192; --synthetic 64]"
+    )
+    g = p.add_argument_group("training")
+    g.add_argument("--epochs", type=int, default=None, help="epochs [30 mono, 40 stereo]")
+    g.add_argument("--batch-size", type=int, default=None, help="images per process and step [6 mono, 4 stereo]")
+    g.add_argument("--lr", type=float, default=None, help="AdamW learning rate [1e-4]")
+    g.add_argument("--weight-decay", type=float, default=None, help="AdamW weight decay [0.01, torch's default]")
+    g.add_argument("--max-steps", type=int, default=None, help="at most this many batches an epoch [5000]")
+    g.add_argument("--amp", action="store_true", default=None, help="autocast: bf16 on CPU, fp16 + GradScaler on CUDA")
+    g.add_argument("--seed", type=int, default=None, help="seed of everything (init, sampling, augmentation) [0]")
+    g.add_argument("--log-every", type=int, default=None, help="log the training losses every N steps [10]")
+    g = p.add_argument_group("hierarchical supervision (paper Eq. 2-12)")
+    g.add_argument("--no-distill", action="store_true", default=None, help="no teacher: the MSCRF + ViT baseline")
+    g.add_argument("--no-map", action="store_true", default=None, help="lambda_map = 0 (Table 4: latent only)")
+    g.add_argument("--no-latent", action="store_true", default=None, help="lambda_cos = lambda_kl = 0 (map only)")
+    g.add_argument("--lambda-map", type=float, default=None, help="weight of the correlation loss [0.5]")
+    g.add_argument("--lambda-cos", type=float, default=None, help="weight of the cosine loss [1.0]")
+    g.add_argument("--lambda-kl", type=float, default=None, help="weight of the KL loss [0.1]")
+    g.add_argument("--temperature", type=float, default=None, help="softmax temperature of the KL loss [1.0]")
+    g.add_argument(
+        "--verification",
+        choices=VERIFICATION_CHOICES,
+        default=None,
+        help="how the RGB confidence is applied (none = Table 5 without verification) [weight]",
+    )
+    g.add_argument(
+        "--align-layers",
+        type=int,
+        nargs="+",
+        default=None,
+        help="student block indices to align (negative allowed) [every block]",
+    )
+    g = p.add_argument_group("evaluation and output")
+    g.add_argument("--output-dir", type=Path, default=None, help="[runs/ms2_<mode> or runs/synthetic_<mode>]")
+    g.add_argument("--median-scaling", action="store_true", default=None, help="per-image median scaling")
+    g.add_argument("--resume", type=Path, default=None, help="continue a run exactly from its last.pt (or best.pt)")
+    g.add_argument("--eval-only", action="store_true", default=None, help="evaluate --checkpoint on the test sets")
+    g.add_argument("--checkpoint", type=Path, default=None, help="student.pt, best.pt or last.pt to evaluate")
+    g.add_argument(
+        "--profile",
+        action="store_true",
+        default=None,
+        help="print parameters (M), FLOPs and ms per image of the thermal model (paper Table 6) and exit",
+    )
+    g.add_argument("--num-vis", type=int, default=None, help="PNGs saved per evaluated split [4]")
+    return p
+
+
+_PLAIN_DEFAULTS: dict[str, Any] = {
+    "mode": "mono",
+    "depth_folder": "depth_filtered",
+    "weight_decay": 0.01,
+    "lambda_map": 0.5,
+    "lambda_cos": 1.0,
+    "lambda_kl": 0.1,
+    "temperature": 1.0,
+    "verification": "weight",
+    "seed": 0,
+    "num_vis": 4,
+    "synthetic": False,
+    "pretrained": False,
+    "amp": False,
+    "no_distill": False,
+    "no_map": False,
+    "no_latent": False,
+    "median_scaling": False,
+    "eval_only": False,
+    "profile": False,
+}
+
+
+def resolve_args(args: argparse.Namespace, saved: Mapping[str, Any] | None = None) -> argparse.Namespace:
+    """Fill the flags that were not given: from ``saved`` (a resumed run's or a checkpoint's settings), then the
+    --synthetic configuration, then the MS^2 defaults; then check everything. ``args.explicit`` lists the given ones.
+
+    Raises:
+        ValueError: a flag value or a combination of flags that cannot work.
+    """
+    out = argparse.Namespace(**vars(args))
+    out.explicit = sorted(k for k, v in vars(args).items() if v is not None)
+    if saved:
+        for key in _RESTORED:
+            if key == "synthetic" and out.data_root is not None:
+                continue  # an explicit dataset wins over the synthetic one the checkpoint was trained on
+            if getattr(out, key, None) is None and key in saved and saved[key] is not None:
+                value = saved[key]
+                setattr(out, key, Path(value) if key == "teacher_weights" else value)
+    for key, value in _PLAIN_DEFAULTS.items():
+        if getattr(out, key) is None:
+            setattr(out, key, value)
+    table = SYNTHETIC_CONFIG if out.synthetic else REAL_DEFAULTS
+    # An explicit --backbone replaces the synthetic tiny encoder (and its preset) unless a preset is given too.
+    backbone_given = "backbone" in out.explicit and (not saved or saved.get("backbone") != out.backbone)
+    for key, value in table.items():
+        if getattr(out, key) is None:
+            if key in ("preset", "encoder_kwargs") and backbone_given and out.synthetic:
+                continue
+            setattr(out, key, value[out.mode] if isinstance(value, dict) and key != "encoder_kwargs" else value)
+    if out.teacher_backbone is None:
+        out.teacher_backbone = out.backbone
+    if out.preset is None:
+        out.preset = _preset_for(out.backbone)
+    out.img_size = tuple(int(s) for s in out.img_size)
+    if out.align_layers is not None:
+        out.align_layers = [int(i) for i in out.align_layers]
+    _validate(out)
+    return out
+
+
+def _preset_for(backbone: str) -> str:
+    name = backbone.lower()
+    if "large" in name or "vitl" in name:
+        return "vit_l"
+    if "small" in name or "vits" in name:
+        return "vit_s"
+    return "vit_b"
+
+
+def _validate(a: argparse.Namespace) -> None:
+    def need(ok: bool, message: str) -> None:
+        if not ok:
+            raise ValueError(message)
+
+    h, w = a.img_size
+    need(h > 0 and w > 0 and h % 16 == 0 and w % 16 == 0, f"--img-size must be positive multiples of 16, got {h} {w}")
+    for name in ("epochs", "batch_size", "max_steps", "log_every"):
+        need(getattr(a, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(a, name)}")
+    need(a.workers >= 0, f"--workers must be >= 0, got {a.workers}")
+    need(a.num_vis >= 0, f"--num-vis must be >= 0, got {a.num_vis}")
+    need(a.lr > 0 and math.isfinite(a.lr), f"--lr must be a positive number, got {a.lr}")
+    need(a.weight_decay >= 0, f"--weight-decay must be >= 0, got {a.weight_decay}")
+    for name in ("lambda_map", "lambda_cos", "lambda_kl"):
+        value = getattr(a, name)
+        need(value >= 0 and math.isfinite(value), f"--{name.replace('_', '-')} must be >= 0, got {value}")
+    need(a.temperature > 0, f"--temperature must be > 0, got {a.temperature}")
+    need(a.max_disp >= 32 and a.max_disp % 32 == 0, f"--max-disp must be a positive multiple of 32, got {a.max_disp}")
+    for name in ("encoder_kwargs", "teacher_kwargs"):
+        value = getattr(a, name)
+        need(
+            value is None or isinstance(value, dict), f"--{name.replace('_', '-')} must be a JSON object, got {value!r}"
+        )
+    if not a.no_distill:
+        need(
+            not (a.no_map and a.no_latent),
+            "--no-map together with --no-latent leaves no alignment term: use --no-distill for the baseline",
+        )
+    if a.eval_only:
+        need(a.checkpoint is not None, "--eval-only needs --checkpoint PATH (student.pt, best.pt or last.pt)")
+        need(a.resume is None, "--eval-only and --resume exclude each other")
+    elif a.checkpoint is not None and not a.profile:
+        raise ValueError("--checkpoint is read by --eval-only or --profile; to continue training use --resume")
+    for flag, path in (("--weights", a.weights), ("--teacher-weights", a.teacher_weights)):
+        if path is not None and not Path(path).is_file():
+            raise FileNotFoundError(f"{flag}: no such file: {path}")
+    for flag, path in (("--resume", a.resume), ("--checkpoint", a.checkpoint)):
+        if path is not None and not Path(path).is_file():
+            raise FileNotFoundError(f"{flag}: no such checkpoint file: {path}")
+    if not a.synthetic and not a.profile:
+        need(a.data_root is not None, "give --data-root PATH (an MS^2 root) or --synthetic")
+        if not Path(a.data_root).is_dir():
+            raise FileNotFoundError(f"--data-root: no such folder: {a.data_root}")
+
+
+# ======================================================================================================================
+# processes
+# ======================================================================================================================
+@dataclasses.dataclass
+class Runtime:
+    """Where this process runs: rank, world size, device; ``main`` is rank 0 (it logs and saves)."""
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    device: torch.device = dataclasses.field(default_factory=lambda: torch.device("cpu"))
+    owns_group: bool = False
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world > 1
+
+    def barrier(self) -> None:
+        if self.distributed:
+            dist.barrier()
+
+    def print(self, *values: Any) -> None:
+        if self.main:
+            print(*values, flush=True)
+
+    def mean(self, values: Mapping[str, float]) -> dict[str, float]:
+        """Average scalars over the ranks (a collective; the same order of keys on every rank)."""
+        if not self.distributed:
+            return dict(values)
+        keys = sorted(values)
+        packed = torch.tensor([float(values[k]) for k in keys], dtype=torch.float64, device=self._reduce_device())
+        dist.all_reduce(packed)
+        return dict(zip(keys, (packed / self.world).tolist(), strict=True))
+
+    def sum(self, values: Sequence[float]) -> list[float]:
+        if not self.distributed:
+            return [float(v) for v in values]
+        packed = torch.tensor([float(v) for v in values], dtype=torch.float64, device=self._reduce_device())
+        dist.all_reduce(packed)
+        return packed.tolist()
+
+    def sync_buffers(self, module: nn.Module) -> None:
+        """Give every rank rank 0's buffers (BatchNorm running statistics drift apart under DDP)."""
+        if self.distributed:
+            for buffer in module.buffers():
+                dist.broadcast(buffer, src=0)
+
+    def broadcast(self, value: Any) -> Any:
+        if not self.distributed:
+            return value
+        box = [value]
+        dist.broadcast_object_list(box, src=0)
+        return box[0]
+
+    def _reduce_device(self) -> torch.device:
+        return self.device if dist.get_backend() == "nccl" else torch.device("cpu")
+
+
+def init_runtime() -> Runtime:
+    """One process, or DDP when launched by torchrun (``WORLD_SIZE`` > 1): NCCL on GPUs, gloo on CPUs."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Runtime(device=torch.device("cuda" if torch.cuda.is_available() else "cpu"))
+    rank = int(os.environ["RANK"])
+    local_rank = int(os.environ.get("LOCAL_RANK", rank))
+    if torch.cuda.is_available():
+        torch.cuda.set_device(local_rank)
+        device, backend = torch.device("cuda", local_rank), "nccl"
+    else:
+        device, backend = torch.device("cpu"), "gloo"
+    owns = not dist.is_initialized()
+    if owns:
+        dist.init_process_group(backend=backend)
+    return Runtime(rank=rank, world=world, local_rank=local_rank, device=device, owns_group=owns)
+
+
+class ShardSampler(Sampler[int]):
+    """Evaluation shard of a rank: indices ``rank, rank + world, ...``; no padding, so no image counts twice."""
+
+    def __init__(self, length: int, rank: int, world: int) -> None:
+        self.indices = list(range(rank, length, world))
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.indices)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def rng_state() -> dict[str, Any]:
+    """Python, numpy and torch RNG states in types ``torch.load(weights_only=True)`` accepts."""
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
+    state: dict[str, Any] = {
+        "python": random.getstate(),
+        "numpy": (kind, torch.from_numpy(np.asarray(keys, dtype=np.int64)), int(pos), int(has_gauss), float(gauss)),
+        "torch": torch.get_rng_state(),
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: Mapping[str, Any]) -> None:
+    random.setstate(_to_tuple(state["python"]))
+    kind, keys, pos, has_gauss, gauss = state["numpy"]
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, gauss))
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _to_tuple(value: Any) -> Any:
+    return tuple(_to_tuple(v) for v in value) if isinstance(value, (list, tuple)) else value
+
+
+# ======================================================================================================================
+# data
+# ======================================================================================================================
+def prepare_synthetic(args: argparse.Namespace, rt: Runtime) -> tuple[Path, tempfile.TemporaryDirectory | None]:
+    """Write the synthetic tree (rank 0) under --data-root or a temporary folder, or reuse an identical one."""
+    from synthetic_ms2 import write_synthetic_ms2
+
+    temp: tempfile.TemporaryDirectory | None = None
+    if args.data_root is not None:
+        root = Path(args.data_root)
+    else:
+        if rt.main:
+            temp = tempfile.TemporaryDirectory(prefix="synthetic_ms2_")
+        root = Path(rt.broadcast(temp.name if temp is not None else None))
+    h, w = args.img_size
+    spec = {
+        "seed": int(args.seed),
+        "thermal_size": [h, w],
+        "rgb_size": [h, int(round(w * 1.2))],  # RGB is resized to the thermal size by the reader anyway
+        "frames_per_seq": dict(SYNTHETIC_FRAMES),
+    }
+    if rt.main:
+        marker = root / SYNTHETIC_MARKER
+        existing = json.loads(marker.read_text()) if marker.is_file() else None
+        if existing == spec:
+            print(f"synthetic MS^2 tree: reusing {root}", flush=True)
+        else:
+            if existing is None and (root / "train_list.txt").exists():
+                raise ValueError(
+                    f"--synthetic: {root} already holds a dataset that this script did not write; refusing to "
+                    "overwrite it (give an empty or new --data-root)"
+                )
+            start = time.perf_counter()
+            write_synthetic_ms2(
+                root,
+                seed=spec["seed"],
+                thermal_size=tuple(spec["thermal_size"]),
+                rgb_size=tuple(spec["rgb_size"]),
+                frames_per_seq=spec["frames_per_seq"],
+            )
+            marker.write_text(json.dumps(spec, indent=1))
+            frames = sum(spec["frames_per_seq"][s] * (8 if s == "train" else 3) for s in SYNTHETIC_FRAMES)
+            print(f"synthetic MS^2 tree: wrote {frames} frames to {root} in {time.perf_counter() - start:.1f} s")
+    rt.barrier()
+    return root, temp
+
+
+def make_dataset(args: argparse.Namespace, root: Path, split: str, *, train: bool, with_rgb: bool) -> MS2Dataset:
+    return MS2Dataset(
+        root,
+        split,
+        img_size=args.img_size,
+        depth_folder=args.depth_folder,
+        stereo=args.mode == "stereo",
+        with_rgb=with_rgb,
+        augment=train,
+        seed=args.seed,
+    )
+
+
+def make_loader(
+    dataset: Dataset, args: argparse.Namespace, rt: Runtime, *, train: bool, sampler: Sampler | None = None
+) -> DataLoader:
+    return DataLoader(
+        dataset,
+        batch_size=args.batch_size,
+        sampler=sampler if sampler is not None else ShardSampler(len(dataset), rt.rank, rt.world),
+        num_workers=args.workers,
+        pin_memory=rt.device.type == "cuda",
+        drop_last=train,  # BatchNorm in the PPM cannot train on a batch of 1
+    )
+
+
+def to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
+    return {k: v.to(device, non_blocking=True) if isinstance(v, Tensor) else v for k, v in batch.items()}
+
+
+# ======================================================================================================================
+# models
+# ======================================================================================================================
+def model_config(args: argparse.Namespace) -> MSCRFConfig:
+    overrides: dict[str, Any] = {"encoder": args.backbone, "img_size": tuple(args.img_size)}
+    if args.encoder_kwargs is not None:
+        overrides["encoder_kwargs"] = dict(args.encoder_kwargs)
+        if args.preset == "tiny":
+            overrides["layers"] = None  # another depth: the decoder reads the default four blocks
+    if args.mode == "stereo":
+        overrides.update(stereo=True, max_disp=int(args.max_disp))
+    return MSCRFConfig.preset(args.preset, **overrides)
+
+
+def build_student(args: argparse.Namespace) -> nn.Module:
+    return build_mscrf(
+        model_config(args), weights=args.weights, pretrained=bool(args.pretrained and args.weights is None)
+    )
+
+
+def build_teacher(args: argparse.Namespace, student_config: MSCRFConfig) -> nn.Module:
+    """The frozen RGB encoder: same family and input size; the student's encoder kwargs when it is the same model."""
+    if args.teacher_kwargs is not None:
+        kwargs = dict(args.teacher_kwargs)
+    elif args.teacher_backbone == student_config.encoder:
+        kwargs = dict(student_config.encoder_kwargs)
+    else:
+        kwargs = {}
+    teacher = build_encoder(
+        args.teacher_backbone,
+        img_size=tuple(args.img_size),
+        pretrained=bool(args.pretrained and args.teacher_weights is None),
+        **kwargs,
+    )
+    if args.teacher_weights is not None:
+        load_encoder_weights(teacher, args.teacher_weights)
+    return teacher
+
+
+def build_supervision(args: argparse.Namespace, teacher: nn.Module, student: nn.Module) -> HierarchicalSupervision:
+    try:
+        return HierarchicalSupervision(
+            teacher,
+            student.encoder,
+            layers=args.align_layers,
+            lambda_map=0.0 if args.no_map else args.lambda_map,
+            lambda_cos=0.0 if args.no_latent else args.lambda_cos,
+            lambda_kl=0.0 if args.no_latent else args.lambda_kl,
+            temperature=args.temperature,
+            verification=None if args.verification == "none" else args.verification,
+        )
+    except ValueError as error:
+        raise ValueError(f"cannot build the hierarchical supervision (--align-layers, lambdas...): {error}") from error
+
+
+class TrainNet(nn.Module):
+    """Student and (optionally) the supervision in one module, so that DDP sees the projectors' use in forward.
+
+    The teacher is held by the supervision outside the module registry: it is never part of DDP, of
+    ``state_dict()`` or of the optimizer.
+    """
+
+    def __init__(self, model: nn.Module, hs: HierarchicalSupervision | None, stereo: bool) -> None:
+        super().__init__()
+        self.model = model
+        self.hs = hs
+        self.stereo = stereo
+
+    def forward(self, batch: Mapping[str, Any]) -> dict[str, Tensor]:
+        depth = batch["depth"]
+        if self.stereo:
+            out = self.model(batch["thermal"], batch["thermal_right"], batch["baseline"], batch["fx"], with_mono=True)
+            gt_disp = depth_to_disparity(depth, batch["baseline"], batch["fx"])
+            parts = mono_stereo_loss(out, gt_disp, max_disp=float(self.model.config.max_disp))
+            losses = {"depth_loss": parts["loss"], "stereo_loss": parts["stereo"], "mono_loss": parts["mono"]}
+        else:
+            losses = {"depth_loss": silog_loss(self.model(batch["thermal"]), depth)}
+        total = losses["depth_loss"]
+        if self.hs is not None:
+            if self.stereo:  # one encoder call on cat([left, right]) was captured: both views are aligned
+                rgb = torch.cat([batch["rgb"], batch["rgb_right"]])
+                confidence = torch.cat([batch["confidence"], batch["confidence_right"]])
+            else:
+                rgb, confidence = batch["rgb"], batch["confidence"]
+            sup = self.hs(rgb, confidence=confidence)
+            losses.update(distill_loss=sup.loss, map_loss=sup.map_loss, cos_loss=sup.cos_loss, kl_loss=sup.kl_loss)
+            total = total + sup.loss
+        losses["loss"] = total
+        return losses
+
+
+def unwrap(model: nn.Module) -> nn.Module:
+    return model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
+
+
+def autocast(args: argparse.Namespace, device: torch.device) -> contextlib.AbstractContextManager:
+    if not args.amp:
+        return contextlib.nullcontext()
+    dtype = torch.float16 if device.type == "cuda" else torch.bfloat16
+    return torch.autocast(device_type=device.type, dtype=dtype)
+
+
+# ======================================================================================================================
+# checkpoints
+# ======================================================================================================================
+def _settings(args: argparse.Namespace) -> dict[str, Any]:
+    return {k: _plain(getattr(args, k)) for k in _SETTINGS}
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, tuple):
+        return list(value)
+    return value
+
+
+def saved_args(args: argparse.Namespace) -> dict[str, Any]:
+    return {k: _plain(getattr(args, k)) for k in _RESTORED}
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Read a checkpoint written by this script (``student.pt``, ``best.pt`` or ``last.pt``) on the CPU.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: not a checkpoint of this script.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no such checkpoint file: {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # noqa: BLE001 - pickle, zip and torch errors alike mean "not ours"
+        raise ValueError(f"cannot read checkpoint {path}: {error}") from error
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(
+            f"{path} is not a checkpoint of examples/train_ms2.py (expected a dict with format={CHECKPOINT_FORMAT!r}; "
+            "for encoder weights use --weights)"
+        )
+    if ckpt.get("version", 0) > CHECKPOINT_VERSION:
+        raise ValueError(f"{path}: checkpoint version {ckpt.get('version')} is newer than {CHECKPOINT_VERSION}")
+    return ckpt
+
+
+def _atomic_save(obj: Any, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def student_checkpoint(model: nn.Module, args: argparse.Namespace, extra: Mapping[str, Any]) -> dict[str, Any]:
+    """The thermal model alone: its config and state_dict (no teacher, projectors or optimizer), and settings."""
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "kind": "student",
+        "model_config": model.config.to_dict(),
+        "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "settings": _settings(args),
+        **extra,
+    }
+
+
+# ======================================================================================================================
+# evaluation
+# ======================================================================================================================
+@torch.no_grad()
+def evaluate(
+    model: nn.Module,
+    loader: DataLoader,
+    args: argparse.Namespace,
+    rt: Runtime,
+    *,
+    baseline_depth: float | None = None,
+    desc: str = "eval",
+    vis_prefix: Path | None = None,
+) -> dict[str, Any]:
+    """Metrics of ``model`` on a loader (all ranks' shards), and of the constant ``baseline_depth`` predictor.
+
+    Returns ``{"metrics": {...}, "baseline": {...} or None, "images": n}``; stereo metrics hold the seven depth
+    keys (depth from the stereo disparity) and the disparity keys.
+    """
+    model.eval()
+    stereo = args.mode == "stereo"
+    depth_acc = MetricAccumulator("depth", median_scaling=bool(args.median_scaling))
+    disp_acc = MetricAccumulator("disparity", max_disp=METRIC_MAX_DISP) if stereo else None
+    base_acc = MetricAccumulator("depth", median_scaling=bool(args.median_scaling))
+    saved = 0
+    for batch in _progress(loader, rt, desc):
+        batch = to_device(batch, rt.device)
+        gt = batch["depth"]
+        with autocast(args, rt.device):
+            if stereo:
+                out = model(batch["thermal"], batch["thermal_right"], batch["baseline"], batch["fx"], with_mono=False)
+                pred = out["depth"].float()
+            else:
+                pred = model(batch["thermal"]).float()
+        depth_acc.update(pred, gt)
+        if disp_acc is not None:
+            disp_acc.update(out["disparity"].float(), depth_to_disparity(gt, batch["baseline"], batch["fx"]))
+        if baseline_depth is not None:
+            base_acc.update(torch.full_like(gt, float(baseline_depth)), gt)
+        if vis_prefix is not None and rt.main and saved < args.num_vis:
+            for i in range(min(args.num_vis - saved, pred.shape[0])):
+                save_visual(vis_prefix.with_name(f"{vis_prefix.name}_{saved:02d}.png"), batch, pred, i)
+                saved += 1
+    metrics = depth_acc.sync().compute()
+    if disp_acc is not None:
+        metrics.update(disp_acc.sync().compute())
+    baseline = base_acc.sync().compute() if baseline_depth is not None else None
+    return {"metrics": metrics, "baseline": baseline, "images": depth_acc.num_images}
+
+
+def evaluate_tests(
+    model: nn.Module, args: argparse.Namespace, rt: Runtime, root: Path, baseline_depth: float | None, vis_dir: Path
+) -> tuple[dict[str, dict[str, float]], dict[str, dict[str, float]] | None]:
+    """metrics.json content (test_day, test_night, test_rainy, avg = unweighted mean of the three) and baseline."""
+    results, baselines = {}, {}
+    for split, _ in TEST_SPLITS:
+        loader = make_loader(make_dataset(args, root, split, train=False, with_rgb=False), args, rt, train=False)
+        res = evaluate(model, loader, args, rt, baseline_depth=baseline_depth, desc=split, vis_prefix=vis_dir / split)
+        results[split], baselines[split] = res["metrics"], res["baseline"]
+    results["avg"] = _average_rows([results[s] for s, _ in TEST_SPLITS])
+    if baseline_depth is None:
+        return results, None
+    baselines["avg"] = _average_rows([baselines[s] for s, _ in TEST_SPLITS])
+    return results, baselines
+
+
+def _average_rows(rows: Sequence[Mapping[str, float]]) -> dict[str, float]:
+    return {k: float(sum(r[k] for r in rows) / len(rows)) for k in rows[0]}
+
+
+_COLUMNS = (
+    ("abs_rel", "AbsRel"),
+    ("sq_rel", "SqRel"),
+    ("rmse", "RMSE"),
+    ("rmse_log", "RMSElog"),
+    ("delta1", "d<1.25"),
+    ("delta2", "d<1.25^2"),
+    ("delta3", "d<1.25^3"),
+)
+_DISP_COLUMNS = (("epe", "EPE"), ("d1", "D1"), ("bad1", ">1px"), ("bad2", ">2px"), ("bad3", ">3px"))
+
+
+def format_table(results: Mapping[str, Mapping[str, float]], title: str) -> str:
+    """The paper's Table 1 layout: Day / Night / Rain / Avg rows; the disparity columns when present.
+
+    Example:
+        >>> row = dict(abs_rel=0.1, sq_rel=0.5, rmse=3.5, rmse_log=0.13, delta1=0.9, delta2=0.98, delta3=0.99)
+        >>> print(format_table({"test_day": row, "test_night": row, "test_rainy": row, "avg": row}, "RGB-HS (Mono)"))
+        RGB-HS (Mono)
+        TestSet   AbsRel   SqRel    RMSE RMSElog  d<1.25 d<1.25^2 d<1.25^3
+        Day        0.100   0.500   3.500   0.130   0.900    0.980    0.990
+        Night      0.100   0.500   3.500   0.130   0.900    0.980    0.990
+        Rain       0.100   0.500   3.500   0.130   0.900    0.980    0.990
+        ------------------------------------------------------------------
+        Avg        0.100   0.500   3.500   0.130   0.900    0.980    0.990
+    """
+    columns = list(_COLUMNS)
+    if all(k in results["avg"] for k, _ in _DISP_COLUMNS):
+        columns += list(_DISP_COLUMNS)
+    widths = [max(7, len(label)) for _, label in columns]
+    header = f"{'TestSet':<8}" + "".join(f" {label:>{w}}" for (_, label), w in zip(columns, widths, strict=True))
+    lines = [title, header]
+    rows = [*TEST_SPLITS, ("avg", "Avg")]
+    for split, name in rows:
+        if split == "avg":
+            lines.append("-" * len(header))
+        values = results[split]
+        lines.append(f"{name:<8}" + "".join(f" {values[k]:>{w}.3f}" for (k, _), w in zip(columns, widths, strict=True)))
+    return "\n".join(lines)
+
+
+def save_visual(path: Path, batch: Mapping[str, Any], pred: Tensor, index: int) -> None:
+    """Thermal input | prediction | ground truth side by side (depth as inverse depth, one colour scale)."""
+    from PIL import Image
+
+    thermal = batch["thermal"][index, 0].float().cpu()
+    thermal = (thermal - thermal.min()) / (thermal.max() - thermal.min()).clamp_min(1e-6)
+    gt = batch["depth"][index, 0].float().cpu()
+    p = pred[index, 0].float().cpu()
+    valid = gt > 1e-3
+    inv_gt = torch.where(valid, 1.0 / gt.clamp_min(1e-3), torch.zeros_like(gt))
+    inv_p = 1.0 / p.clamp_min(1e-3)
+    top = float(inv_gt[valid].max()) if bool(valid.any()) else float(inv_p.max())
+    bottom = float(inv_gt[valid].min()) if bool(valid.any()) else float(inv_p.min())
+    span = max(top - bottom, 1e-6)
+
+    def colour(x: Tensor, mask: Tensor | None = None) -> np.ndarray:
+        rgb = _colormap(((x - bottom) / span).clamp(0, 1).numpy())
+        if mask is not None:
+            rgb[~mask.numpy()] = 0
+        return rgb
+
+    grey = (thermal.numpy()[..., None].repeat(3, axis=-1) * 255).astype(np.uint8)
+    image = np.concatenate([grey, colour(inv_p), colour(inv_gt, valid)], axis=1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(image).save(path)
+
+
+def _colormap(x: np.ndarray) -> np.ndarray:
+    """(H, W) in [0, 1] -> (H, W, 3) uint8 with matplotlib's magma, or grey without matplotlib."""
+    try:
+        from matplotlib import colormaps
+
+        return (colormaps["magma"](x)[..., :3] * 255).astype(np.uint8)
+    except ImportError:
+        return (x[..., None].repeat(3, axis=-1) * 255).astype(np.uint8)
+
+
+# ======================================================================================================================
+# profile (paper Table 6)
+# ======================================================================================================================
+@torch.no_grad()
+def profile_thermal_model(
+    model: nn.Module, img_size: Sequence[int], device: torch.device, *, warmup: int = 3, reps: int = 10
+) -> dict[str, float]:
+    """Parameters (M), FLOPs of one image (torch.utils.flop_counter) and ms per image (batch 1) of the thermal model.
+
+    ``FlopCounterMode`` counts a multiply-add as 2 FLOPs; fvcore (used by the MSCRF timing script) counts it as 1,
+    so ``macs_g`` (= flops / 2) is the number to compare with fvcore-based tables.
+    """
+    from torch.utils.flop_counter import FlopCounterMode
+
+    model = model.to(device).eval()
+    x = torch.randn(1, 3, *img_size, device=device)
+    stereo = getattr(model, "_stereo", False)
+
+    def run() -> Any:
+        return model(x, x, 0.3, 100.0, with_mono=False) if stereo else model(x)
+
+    counter = FlopCounterMode(display=False)
+    with counter:
+        run()
+    flops = float(counter.get_total_flops())
+    for _ in range(warmup):
+        run()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    start = time.perf_counter()
+    for _ in range(reps):
+        run()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    ms = (time.perf_counter() - start) / reps * 1000
+    params = sum(p.numel() for p in model.parameters())
+    encoder = sum(p.numel() for p in model.encoder.parameters())
+    return {
+        "params_m": params / 1e6,
+        "encoder_params_m": encoder / 1e6,
+        "flops_g": flops / 1e9,
+        "macs_g": flops / 2e9,
+        "ms_per_image": ms,
+    }
+
+
+# ======================================================================================================================
+# logging
+# ======================================================================================================================
+class Logger:
+    """JSONL always, TensorBoard when importable; rank 0 only."""
+
+    def __init__(self, output_dir: Path, rt: Runtime, *, append: bool) -> None:
+        self.active = rt.main
+        self.file = None
+        self.writer = None
+        if not self.active:
+            return
+        self.file = open(output_dir / "log.jsonl", "a" if append else "w", encoding="utf-8")  # noqa: SIM115
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(log_dir=str(output_dir / "tensorboard"))
+        except ImportError:
+            self.writer = None
+
+    def log(self, kind: str, step: int, values: Mapping[str, Any], **fields: Any) -> None:
+        if not self.active:
+            return
+        record = {"type": kind, "step": step, **fields, **values}
+        self.file.write(json.dumps(record) + "\n")
+        self.file.flush()
+        if self.writer is not None:
+            for key, value in values.items():
+                if isinstance(value, (int, float)) and math.isfinite(value):
+                    self.writer.add_scalar(f"{kind}/{key}", value, step)
+
+    def close(self) -> None:
+        if self.file is not None:
+            self.file.close()
+        if self.writer is not None:
+            self.writer.close()
+
+
+def _progress(iterable: Iterable, rt: Runtime, desc: str, total: int | None = None) -> Iterable:
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return iterable
+    return tqdm(iterable, desc=desc, total=total, disable=not rt.main, leave=False, dynamic_ncols=True, mininterval=1)
+
+
+# ======================================================================================================================
+# main
+# ======================================================================================================================
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line (also callable in-process: ``main(["--synthetic", ...])``); returns 0."""
+    parsed = build_parser().parse_args(argv)
+    rt = init_runtime()
+    try:
+        return _main(parsed, rt)
+    finally:
+        if rt.owns_group and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _main(parsed: argparse.Namespace, rt: Runtime) -> int:
+    # Checkpoint settings are the defaults of a resumed or evaluated run (explicit flags still win).
+    source = parsed.resume or (parsed.checkpoint if parsed.eval_only or parsed.profile else None)
+    ckpt = load_checkpoint(source) if source is not None else None
+    saved = None
+    if ckpt is not None:
+        saved = dict(ckpt.get("args") or {}, **(ckpt.get("settings") or {}))
+        if parsed.mode is not None and saved.get("mode") not in (None, parsed.mode):
+            raise ValueError(f"--mode {parsed.mode} but {source} holds a {saved['mode']} model")
+    if parsed.resume is not None and ckpt.get("kind") != "train":
+        raise ValueError(f"--resume needs last.pt or best.pt (a training checkpoint), got a {ckpt.get('kind')} one")
+    args = resolve_args(parsed, saved)
+    if args.output_dir is None:  # a resumed run continues in its folder; an evaluation writes beside the checkpoint
+        if args.resume is not None:
+            args.output_dir = Path(args.resume).parent
+        elif args.eval_only:
+            args.output_dir = Path(args.checkpoint).parent
+        else:
+            args.output_dir = Path("runs") / f"{'synthetic' if args.synthetic else 'ms2'}_{args.mode}"
+    output_dir = Path(args.output_dir)
+    if rt.main:
+        output_dir.mkdir(parents=True, exist_ok=True)
+    rt.barrier()
+    seed_everything(args.seed)
+
+    if args.profile:
+        return _profile(args, rt, ckpt)
+
+    if args.synthetic:
+        if not args.eval_only:
+            config = model_config(args)
+            chosen = ", ".join(
+                f"{k.replace('_', '-')} {_plain(getattr(args, k))}" + (" (given)" if k in args.explicit else "")
+                for k in ("backbone", "preset", "img_size", "batch_size", "epochs", "max_steps", "lr", "workers")
+                + (("max_disp",) if args.mode == "stereo" else ())
+            )
+            rt.print(
+                f"--synthetic: a CPU-sized configuration (explicit flags override it): {chosen}; encoder "
+                f"{config.encoder} {config.encoder_kwargs}, decoder dims {list(config.crf_dims)}"
+            )
+        root, temp = prepare_synthetic(args, rt)
+    else:
+        root, temp = Path(args.data_root), None
+    try:
+        if args.eval_only:
+            return _eval_only(args, rt, ckpt, root)
+        return _train(args, rt, ckpt, root)
+    finally:
+        rt.barrier()
+        if temp is not None:
+            temp.cleanup()
+
+
+def _load_model(ckpt: Mapping[str, Any], device: torch.device) -> nn.Module:
+    config = MSCRFConfig.from_dict(ckpt["model_config"])
+    model = build_mscrf(config)
+    model.load_state_dict(ckpt["model"])
+    return model.to(device)
+
+
+def _profile(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None) -> int:
+    model = _load_model(ckpt, rt.device) if ckpt is not None else build_mscrf(model_config(args))
+    if rt.main:
+        result = profile_thermal_model(model, args.img_size, rt.device)
+        h, w = args.img_size
+        rt.print(
+            f"thermal {args.mode} model ({model.config.encoder}, {h}x{w}, batch 1, {rt.device.type}):\n"
+            f"  model size   {result['params_m']:.2f} M parameters (encoder {result['encoder_params_m']:.2f} M)\n"
+            f"  FLOPs        {result['flops_g']:.2f} G ({result['flops_g'] / 1e3:.4f} T; "
+            f"{result['macs_g']:.2f} G multiply-adds, fvcore's count)\n"
+            f"  inference    {result['ms_per_image']:.2f} ms per image"
+        )
+        (Path(args.output_dir) / "profile.json").write_text(json.dumps(result, indent=1))
+    return 0
+
+
+def _eval_only(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any], root: Path) -> int:
+    model = _load_model(ckpt, rt.device)
+    rt.print(f"evaluating {args.checkpoint} ({ckpt.get('kind')}, epoch {ckpt.get('epoch')}) on {root}")
+    output_dir = Path(args.output_dir)
+    results, baselines = evaluate_tests(model, args, rt, root, ckpt.get("train_mean_depth"), output_dir / "vis")
+    _report(args, rt, results, baselines, ckpt.get("train_mean_depth"), output_dir)
+    return 0
+
+
+def _report(
+    args: argparse.Namespace,
+    rt: Runtime,
+    results: Mapping[str, Any],
+    baselines: Mapping[str, Any] | None,
+    mean_depth: float | None,
+    output_dir: Path,
+) -> None:
+    if not rt.main:
+        return
+    (output_dir / "metrics.json").write_text(json.dumps(results, indent=1))
+    method = "MSCRF" if args.no_distill else "RGB-HS"
+    scaling = "median scaling" if args.median_scaling else "metric depth, no median scaling"
+    title = f"{method} ({args.mode.capitalize()}) on {'synthetic ' if args.synthetic else ''}MS^2 test sets ({scaling})"
+    print("\n" + format_table(results, title), flush=True)
+    if baselines is not None:
+        print(
+            "\n"
+            + format_table(
+                baselines, f"Mean-depth baseline: predict the training mean depth {mean_depth:.2f} m everywhere"
+            ),
+            flush=True,
+        )
+        ours, base = results["avg"]["abs_rel"], baselines["avg"]["abs_rel"]
+        verdict = f"{base / ours:.1f}x lower" if ours < base else "NOT below it"
+        print(f"\navg test AbsRel {ours:.3f} vs {base:.3f} for the mean-depth predictor ({verdict})", flush=True)
+    print(f"wrote {output_dir / 'metrics.json'}", flush=True)
+
+
+def _random_init_warning(args: argparse.Namespace, rt: Runtime) -> None:
+    random_parts = []
+    if args.weights is None and not args.pretrained:
+        random_parts.append("the thermal encoder")
+    if not args.no_distill and args.teacher_weights is None and not args.pretrained:
+        random_parts.append("the RGB teacher")
+    if random_parts:
+        verb = "start" if len(random_parts) > 1 else "starts"
+        rt.print(
+            f"WARNING: {' and '.join(random_parts)} {verb} from random weights (no --weights, --teacher-weights "
+            "or --pretrained). The paper's results need DINOv3 weights: a random teacher gives random targets. "
+            "Running anyway."
+        )
+
+
+def _train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None, root: Path) -> int:
+    output_dir = Path(args.output_dir)
+    stereo = args.mode == "stereo"
+    distill = not args.no_distill
+    if ckpt is None:
+        _random_init_warning(args, rt)
+
+    train_set = make_dataset(args, root, "train", train=True, with_rgb=distill)
+    val_set = make_dataset(args, root, "val", train=False, with_rgb=False)
+    per_rank = len(train_set) // rt.world
+    if per_rank < args.batch_size:
+        raise ValueError(
+            f"the train split has {len(train_set)} samples, {per_rank} per process: fewer than --batch-size "
+            f"{args.batch_size} (training drops incomplete batches)"
+        )
+    sampler = DistributedSampler(
+        train_set, num_replicas=rt.world, rank=rt.rank, shuffle=True, seed=args.seed, drop_last=True
+    )
+    train_loader = make_loader(train_set, args, rt, train=True, sampler=sampler)
+    val_loader = make_loader(val_set, args, rt, train=False)
+    steps_per_epoch = min(len(train_loader), args.max_steps)
+
+    if ckpt is not None:
+        model = build_mscrf(MSCRFConfig.from_dict(ckpt["model_config"]))
+        model.load_state_dict(ckpt["model"])
+    else:
+        model = build_student(args)
+    model = model.to(rt.device)
+    hs = None
+    if distill:
+        teacher = build_teacher(args, model.config).to(rt.device)
+        hs = build_supervision(args, teacher, model).to(rt.device)
+        if ckpt is not None and ckpt.get("wrapper") is not None:
+            hs.load_state_dict(ckpt["wrapper"])
+    net: nn.Module = TrainNet(model, hs, stereo)
+    if rt.distributed:
+        net = nn.parallel.DistributedDataParallel(net, device_ids=[rt.local_rank] if rt.device.type == "cuda" else None)
+    params = [p for p in unwrap(net).parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
+    # MSCRF: cosine annealing with warm restarts every 10 epochs down to 1e-6, stepped once an epoch.
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(optimizer, T_0=10, T_mult=1, eta_min=1e-6)
+    scaler = torch.amp.GradScaler("cuda") if args.amp and rt.device.type == "cuda" else None
+
+    start_epoch, step, best_val, best_epoch = 0, 0, math.inf, -1
+    depth_sum, depth_count = 0.0, 0.0
+    if ckpt is not None:
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        if scaler is not None and ckpt.get("scaler"):
+            scaler.load_state_dict(ckpt["scaler"])
+        start_epoch, step = int(ckpt["epoch"]), int(ckpt["step"])
+        best_val, best_epoch = float(ckpt["best_val"]), int(ckpt["best_epoch"])
+        depth_sum, depth_count = float(ckpt["train_depth_sum"]), float(ckpt["train_depth_count"])
+        set_rng_state(ckpt["rng"])
+        resume_best = Path(args.resume).with_name("best.pt")
+        if rt.main and resume_best.is_file() and not (output_dir / "best.pt").exists():
+            shutil.copyfile(resume_best, output_dir / "best.pt")
+        rt.print(f"resumed {args.resume}: epoch {start_epoch}, step {step}, best val AbsRel {best_val:.4f}")
+
+    h, w = args.img_size
+    rt.print(
+        f"{'RGB-HS' if distill else 'MSCRF (no distillation)'} {args.mode}: student {model.config.encoder} "
+        f"({sum(p.numel() for p in model.parameters()) / 1e6:.2f} M params), "
+        + (f"teacher {args.teacher_backbone}, layers {list(hs.layers)} -> {list(hs.teacher_layers)}, " if hs else "")
+        + f"{h}x{w}, {len(train_set)} train / {len(val_set)} val images, {steps_per_epoch} steps x {args.epochs} "
+        f"epochs, batch {args.batch_size} x {rt.world} process(es), {rt.device}; output {output_dir}"
+    )
+    logger = Logger(output_dir, rt, append=ckpt is not None)
+
+    def checkpoint(epoch: int, val_metrics: Mapping[str, float]) -> dict[str, Any]:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "version": CHECKPOINT_VERSION,
+            "kind": "train",
+            "model_config": model.config.to_dict(),
+            "model": model.state_dict(),
+            "wrapper": hs.state_dict() if hs is not None else None,
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "scaler": scaler.state_dict() if scaler is not None else None,
+            "epoch": epoch,
+            "step": step,
+            "best_val": best_val,
+            "best_epoch": best_epoch,
+            "val_metrics": dict(val_metrics),
+            "train_depth_sum": depth_sum,
+            "train_depth_count": depth_count,
+            "train_mean_depth": depth_sum / max(depth_count, 1.0),
+            "rng": rng_state(),
+            "args": saved_args(args),
+            "settings": _settings(args),
+        }
+
+    try:
+        for epoch in range(start_epoch, args.epochs):
+            net.train()
+            sampler.set_epoch(epoch)
+            train_set.set_epoch(epoch)
+            lr = optimizer.param_groups[0]["lr"]
+            bar = _progress(train_loader, rt, f"epoch {epoch + 1}/{args.epochs}", total=steps_per_epoch)
+            seen_depth = torch.zeros(2, dtype=torch.float64, device=rt.device)  # sum, count of valid gt pixels
+            for index, batch in enumerate(bar):
+                if index >= steps_per_epoch:
+                    break
+                batch = to_device(batch, rt.device)
+                with autocast(args, rt.device):
+                    losses = net(batch)
+                optimizer.zero_grad(set_to_none=True)
+                if scaler is not None:
+                    scaler.scale(losses["loss"]).backward()
+                    scaler.step(optimizer)
+                    scaler.update()
+                else:
+                    losses["loss"].backward()
+                    optimizer.step()
+                step += 1
+                with torch.no_grad():
+                    valid = batch["depth"] > 1e-3
+                    seen_depth += torch.stack([batch["depth"][valid].double().sum(), valid.sum().double()])
+                if step % args.log_every == 0 or index == steps_per_epoch - 1:
+                    values = rt.mean({k: float(v.detach()) for k, v in losses.items()})
+                    if not math.isfinite(values["loss"]):
+                        raise FloatingPointError(f"the training loss is {values['loss']} at step {step}")
+                    logger.log("train", step, {**values, "lr": lr}, epoch=epoch)
+                    if hasattr(bar, "set_postfix"):
+                        bar.set_postfix(loss=f"{values['loss']:.3f}")
+            scheduler.step()
+            epoch_sum, epoch_count = rt.sum(seen_depth.tolist())  # the mean-depth baseline sees every rank's data
+            depth_sum, depth_count = depth_sum + epoch_sum, depth_count + epoch_count
+            rt.sync_buffers(model)  # BatchNorm statistics of rank 0 (the saved ones) for validation on every rank
+
+            val = evaluate(
+                model,
+                val_loader,
+                args,
+                rt,
+                desc="val",
+                vis_prefix=output_dir / "vis" / f"val_e{epoch + 1:03d}",
+            )["metrics"]
+            logger.log("val", step, val, epoch=epoch)
+            improved = val["abs_rel"] < best_val
+            if improved:
+                best_val, best_epoch = val["abs_rel"], epoch + 1
+            rt.print(
+                f"epoch {epoch + 1}/{args.epochs}: val AbsRel {val['abs_rel']:.4f} RMSE {val['rmse']:.3f}"
+                + (f" EPE {val['epe']:.3f}" if stereo else "")
+                + (" (best)" if improved else f" (best {best_val:.4f} at epoch {best_epoch})")
+            )
+            if rt.main:
+                state = checkpoint(epoch + 1, val)
+                _atomic_save(state, output_dir / "last.pt")
+                if improved:
+                    _atomic_save(state, output_dir / "best.pt")
+            rt.barrier()
+    except BaseException:
+        logger.close()
+        raise
+
+    # The test evaluation and student.pt are of the best epoch's weights.
+    best_path = output_dir / "best.pt"
+    if best_path.is_file():
+        best = load_checkpoint(best_path)
+        model.load_state_dict(best["model"])
+        best_epoch = int(best["epoch"])
+    else:
+        rt.print("WARNING: no best.pt (validation never improved): testing the last weights")
+    if hs is not None:
+        hs.remove()
+    mean_depth = depth_sum / max(depth_count, 1.0)
+    results, baselines = evaluate_tests(model, args, rt, root, mean_depth, output_dir / "vis")
+    if rt.main:
+        _atomic_save(
+            student_checkpoint(model, args, {"epoch": best_epoch, "train_mean_depth": mean_depth}),
+            output_dir / "student.pt",
+        )
+    for split, values in results.items():
+        logger.log(f"test_{split}" if not split.startswith("test") else split, step, values)
+    logger.close()
+    _report(args, rt, results, baselines, mean_depth, output_dir)
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except (ValueError, FileNotFoundError) as error:
+        print(f"train_ms2.py: error: {error}", file=sys.stderr)
+        sys.exit(2)

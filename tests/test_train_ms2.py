@@ -1,0 +1,361 @@
+"""examples/train_ms2.py end to end on a tiny synthetic MS^2 tree: mono and stereo, with and without distillation,
+eval-only reproduction from student.pt and best.pt, exact resume, DDP with two CPU processes, errors and --profile.
+
+Every run is ``train_ms2.main(argv)`` in this process (DDP: two spawned processes), on 32 x 64 images with the
+``tiny`` MSCRF preset, 1-2 epochs of 2 steps.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import os
+import socket
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples"))
+
+import train_ms2  # noqa: E402
+from mscrf import MSCRF, MSCRFConfig, MSCRFStereo, build_mscrf  # noqa: E402
+
+from thermo_distill.metrics import DEPTH_METRIC_KEYS, DISPARITY_METRIC_KEYS  # noqa: E402
+
+TINY_FRAMES = {"train": 4, "val": 3, "test_day": 10, "test_night": 10, "test_rainy": 10}  # 32 / 3 / 3 x 3 images
+SPLITS = ("test_day", "test_night", "test_rainy")
+# A tiny student, and a teacher of another width so that the projectors (the wrapper's state) exist and train.
+TEACHER_KWARGS = '{"embed_dim": 32, "depth": 4, "num_heads": 2}'
+
+
+def common(root: Path, out: Path, *extra: str) -> list[str]:
+    return [
+        "--data-root",
+        str(root),
+        "--output-dir",
+        str(out),
+        "--preset",
+        "tiny",
+        "--backbone",
+        "vit_small_patch16_dinov3",
+        "--img-size",
+        "32",
+        "64",
+        "--batch-size",
+        "2",
+        "--max-steps",
+        "2",
+        "--epochs",
+        "1",
+        "--workers",
+        "0",
+        "--log-every",
+        "1",
+        "--num-vis",
+        "1",
+        *extra,
+    ]
+
+
+def run(argv: list[str]) -> str:
+    """train_ms2.main(argv) with its stdout captured."""
+    buffer = io.StringIO()
+    with contextlib.redirect_stdout(buffer):
+        assert train_ms2.main(argv) == 0
+    return buffer.getvalue()
+
+
+def read_log(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def train_losses(path: Path) -> list[tuple[int, float]]:
+    return [(r["step"], r["loss"]) for r in read_log(path) if r["type"] == "train"]
+
+
+@pytest.fixture(scope="module")
+def mono_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """RGB-HS (Mono) through --synthetic (a small tree written under --data-root), 1 epoch of 2 steps."""
+    base = tmp_path_factory.mktemp("train_ms2")
+    root, out = base / "data", base / "mono"
+    with pytest.MonkeyPatch.context() as mp_:
+        mp_.setattr(train_ms2, "SYNTHETIC_FRAMES", TINY_FRAMES)
+        stdout = run(["--synthetic", *common(root, out, "--teacher-kwargs", TEACHER_KWARGS)])
+        again = run(["--synthetic", *common(root, base / "mono_again", "--teacher-kwargs", TEACHER_KWARGS)])
+    return {"root": root, "out": out, "base": base, "stdout": stdout, "again": again}
+
+
+# --------------------------------------------------------------------------------------------------- mono
+
+
+def test_synthetic_writes_once_and_says_what_it_picked(mono_run: dict) -> None:
+    assert (mono_run["root"] / "train_list.txt").is_file()
+    assert "wrote" in mono_run["stdout"] and "reusing" in mono_run["again"]
+    assert "--synthetic: a CPU-sized configuration" in mono_run["stdout"]
+    assert "img-size [32, 64] (given)" in mono_run["stdout"]
+    assert "random weights" in mono_run["stdout"]  # neither --weights nor --teacher-weights nor --pretrained
+    # Same data, seed and flags: the same run twice gives the same numbers.
+    first = json.loads((mono_run["out"] / "metrics.json").read_text())
+    second = json.loads((mono_run["base"] / "mono_again" / "metrics.json").read_text())
+    assert first == second
+
+
+def test_mono_outputs_and_table(mono_run: dict) -> None:
+    out = mono_run["out"]
+    for name in ("last.pt", "best.pt", "student.pt", "metrics.json", "log.jsonl"):
+        assert (out / name).is_file(), name
+    assert list((out / "vis").glob("val_e001_*.png")) and list((out / "vis").glob("test_night_*.png"))
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert sorted(metrics) == sorted([*SPLITS, "avg"])
+    for split in metrics:
+        assert sorted(metrics[split]) == sorted(DEPTH_METRIC_KEYS)
+        assert all(math.isfinite(v) for v in metrics[split].values())
+    for key in DEPTH_METRIC_KEYS:  # avg is the unweighted mean of the three sets
+        assert metrics["avg"][key] == pytest.approx(sum(metrics[s][key] for s in SPLITS) / 3, rel=1e-12)
+    lines = mono_run["stdout"].splitlines()
+    header = next(i for i, line in enumerate(lines) if line.startswith("TestSet"))
+    assert "AbsRel" in lines[header] and "d<1.25^3" in lines[header] and "EPE" not in lines[header]
+    day = lines[header + 1].split()
+    assert day[0] == "Day" and float(day[1]) == pytest.approx(metrics["test_day"]["abs_rel"], abs=5e-4)
+    assert [lines[header + k].split()[0] for k in (2, 3, 5)] == ["Night", "Rain", "Avg"]
+    assert "Mean-depth baseline" in mono_run["stdout"] and "for the mean-depth predictor" in mono_run["stdout"]
+
+
+def test_mono_log_holds_every_loss_term(mono_run: dict) -> None:
+    records = read_log(mono_run["out"] / "log.jsonl")
+    train = [r for r in records if r["type"] == "train"]
+    assert [r["step"] for r in train] == [1, 2]
+    for r in train:  # total = SILog + alignment; alignment = 0.5 map + 1.0 cos + 0.1 KL (paper defaults)
+        assert r["loss"] == pytest.approx(r["depth_loss"] + r["distill_loss"], rel=1e-5)
+        assert r["distill_loss"] == pytest.approx(0.5 * r["map_loss"] + r["cos_loss"] + 0.1 * r["kl_loss"], rel=1e-5)
+        assert r["distill_loss"] > 0 and r["lr"] == pytest.approx(train_ms2.SYNTHETIC_CONFIG["lr"])  # --synthetic
+    assert any(r["type"] == "val" for r in records)
+    assert {r["type"] for r in records} >= {"test_day", "test_night", "test_rainy", "test_avg"}
+
+
+def test_student_pt_is_the_thermal_model_alone(mono_run: dict) -> None:
+    out = mono_run["out"]
+    student = torch.load(out / "student.pt", map_location="cpu", weights_only=True)
+    best = torch.load(out / "best.pt", map_location="cpu", weights_only=True)
+    assert student["kind"] == "student"
+    assert not {"wrapper", "optimizer", "scheduler", "teacher", "rng", "args"} & set(student)
+    reference = MSCRF(MSCRFConfig.from_dict(student["model_config"]))
+    assert sorted(student["model"]) == sorted(reference.state_dict())  # no teacher/projector/DDP keys
+    assert not any("teacher" in k or "projector" in k or k.startswith("module.") for k in student["model"])
+    reference.load_state_dict(student["model"])  # strict: exactly the thermal model
+    for key, value in best["model"].items():
+        assert torch.equal(student["model"][key], value), key
+    assert best["wrapper"] is not None and any("projectors" in k for k in best["wrapper"])  # widths 64 -> 32
+    assert not any("teacher" in k for k in best["wrapper"])
+    assert {"optimizer", "scheduler", "epoch", "step", "rng"} <= set(best)
+
+
+@pytest.mark.parametrize("name", ["student.pt", "best.pt"])
+def test_eval_only_reproduces_metrics(mono_run: dict, name: str, tmp_path: Path) -> None:
+    stdout = run(
+        [
+            "--eval-only",
+            "--checkpoint",
+            str(mono_run["out"] / name),
+            "--data-root",
+            str(mono_run["root"]),
+            "--output-dir",
+            str(tmp_path),
+            "--num-vis",
+            "0",
+        ]
+    )
+    assert "TestSet" in stdout
+    # img-size, depth folder, scaling come from the checkpoint; the batch size of the evaluation too (best.pt).
+    expected = json.loads((mono_run["out"] / "metrics.json").read_text())
+    got = json.loads((tmp_path / "metrics.json").read_text())
+    assert sorted(got) == sorted(expected)
+    for split in expected:
+        for key, value in expected[split].items():
+            assert got[split][key] == pytest.approx(value, rel=1e-6, abs=1e-9), (split, key)
+
+
+def test_mono_without_distillation_and_with_weights(mono_run: dict, tmp_path: Path) -> None:
+    weights = tmp_path / "encoder.pt"
+    encoder = build_mscrf("tiny", img_size=(32, 64)).encoder
+    torch.save({"model": encoder.state_dict()}, weights)
+    out = tmp_path / "run"
+    stdout = run(common(mono_run["root"], out, "--no-distill", "--weights", str(weights)))
+    assert "random weights" not in stdout  # the student has weights and there is no teacher
+    assert "MSCRF (Mono)" in stdout
+    train = [r for r in read_log(out / "log.jsonl") if r["type"] == "train"]
+    assert train and all("distill_loss" not in r and r["loss"] == r["depth_loss"] for r in train)
+    assert torch.load(out / "last.pt", map_location="cpu", weights_only=True)["wrapper"] is None
+
+
+# --------------------------------------------------------------------------------------------------- stereo
+
+
+@pytest.mark.parametrize("distill", [True, False])
+def test_stereo_end_to_end(mono_run: dict, tmp_path: Path, distill: bool) -> None:
+    out = tmp_path / "stereo"
+    extra = ["--mode", "stereo", "--max-disp", "64"] + ([] if distill else ["--no-distill"])
+    stdout = run(common(mono_run["root"], out, *extra))
+    metrics = json.loads((out / "metrics.json").read_text())
+    for split in metrics:
+        assert sorted(metrics[split]) == sorted(DEPTH_METRIC_KEYS + DISPARITY_METRIC_KEYS)
+    header = next(line for line in stdout.splitlines() if line.startswith("TestSet"))
+    for column in ("AbsRel", "EPE", "D1", ">1px", ">2px", ">3px"):
+        assert column in header
+    train = [r for r in read_log(out / "log.jsonl") if r["type"] == "train"]
+    for r in train:  # MSCRF stereo loss: 0.5 * mono + 1.0 * stereo (smooth-L1 on disparity)
+        assert r["depth_loss"] == pytest.approx(0.5 * r["mono_loss"] + r["stereo_loss"], rel=1e-5)
+        assert ("distill_loss" in r) == distill
+    student = torch.load(out / "student.pt", map_location="cpu", weights_only=True)
+    reference = MSCRFStereo(MSCRFConfig.from_dict(student["model_config"]))
+    reference.load_state_dict(student["model"])
+    if distill:  # student.pt round-trips through --eval-only
+        again = tmp_path / "eval"
+        run(["--eval-only", "--checkpoint", str(out / "student.pt"), "--data-root", str(mono_run["root"]),
+             "--output-dir", str(again)])  # fmt: skip
+        got = json.loads((again / "metrics.json").read_text())
+        for split in metrics:
+            assert got[split] == pytest.approx(metrics[split], rel=1e-6, abs=1e-9)
+
+
+# --------------------------------------------------------------------------------------------------- resume
+
+
+def test_resume_continues_exactly(mono_run: dict, tmp_path: Path) -> None:
+    extra = ["--teacher-kwargs", TEACHER_KWARGS, "--verification", "scale_student", "--align-layers", "1", "3"]
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    run(common(mono_run["root"], straight, *extra, "--epochs", "2"))
+    run(common(mono_run["root"], split, *extra, "--epochs", "1"))
+    first_half = train_losses(split / "log.jsonl")
+    stdout = run(["--resume", str(split / "last.pt"), "--data-root", str(mono_run["root"]), "--epochs", "2"])
+    assert "resumed" in stdout
+    expected, got = train_losses(straight / "log.jsonl"), train_losses(split / "log.jsonl")
+    assert [s for s, _ in got] == [1, 2, 3, 4] and got[:2] == first_half
+    for (step_a, loss_a), (step_b, loss_b) in zip(expected, got, strict=True):
+        assert step_a == step_b and loss_b == pytest.approx(loss_a, rel=1e-6, abs=1e-7), step_a
+    a = torch.load(straight / "last.pt", map_location="cpu", weights_only=True)
+    b = torch.load(split / "last.pt", map_location="cpu", weights_only=True)
+    assert a["epoch"] == b["epoch"] == 2 and a["step"] == b["step"] == 4
+    for key in a["model"]:
+        torch.testing.assert_close(b["model"][key], a["model"][key], rtol=1e-5, atol=1e-6)
+    for key in a["wrapper"]:
+        torch.testing.assert_close(b["wrapper"][key], a["wrapper"][key], rtol=1e-5, atol=1e-6)
+    assert b["scheduler"]["last_epoch"] == a["scheduler"]["last_epoch"] == 2
+    expected_metrics = json.loads((straight / "metrics.json").read_text())
+    got_metrics = json.loads((split / "metrics.json").read_text())
+    for name, values in expected_metrics.items():
+        assert got_metrics[name] == pytest.approx(values, rel=1e-5), name
+
+
+# --------------------------------------------------------------------------------------------------- DDP
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _ddp_worker(rank: int, world: int, port: int, argv: list[str]) -> None:
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank)
+    )
+    torch.set_num_threads(1)
+    with contextlib.redirect_stdout(io.StringIO()):
+        train_ms2.main(argv)
+
+
+@pytest.mark.skipif(not dist.is_available() or sys.platform == "win32", reason="needs torch.distributed with gloo")
+def test_ddp_two_processes_match_one(mono_run: dict, tmp_path: Path) -> None:
+    out = tmp_path / "ddp"
+    argv = common(mono_run["root"], out, "--teacher-kwargs", TEACHER_KWARGS)
+    mp.spawn(_ddp_worker, args=(2, _free_port(), argv), nprocs=2, join=True)
+    assert (out / "student.pt").is_file() and not list(out.glob("*.tmp"))
+    train = [r for r in read_log(out / "log.jsonl") if r["type"] == "train"]
+    assert [r["step"] for r in train] == [1, 2]  # logged once (rank 0), losses averaged over the two ranks
+    # All-reduced test metrics of the two ranks == one process evaluating the same weights.
+    single = tmp_path / "single"
+    run(["--eval-only", "--checkpoint", str(out / "student.pt"), "--data-root", str(mono_run["root"]),
+         "--output-dir", str(single)])  # fmt: skip
+    expected = json.loads((single / "metrics.json").read_text())
+    got = json.loads((out / "metrics.json").read_text())
+    for split in expected:
+        assert got[split] == pytest.approx(expected[split], rel=1e-5, abs=1e-7), split
+
+
+# --------------------------------------------------------------------------------------------------- flags
+
+
+def test_synthetic_configuration_and_overrides() -> None:
+    parser = train_ms2.build_parser()
+    args = train_ms2.resolve_args(parser.parse_args(["--synthetic"]))
+    assert (args.preset, args.img_size, args.mode, args.no_distill) == ("tiny", (64, 160), "mono", False)
+    assert args.lr == train_ms2.SYNTHETIC_CONFIG["lr"] and args.teacher_backbone == args.backbone
+    args = train_ms2.resolve_args(parser.parse_args(["--synthetic", "--batch-size", "3", "--lr", "2e-4"]))
+    assert (args.batch_size, args.lr, args.preset) == (3, 2e-4, "tiny")
+    args = train_ms2.resolve_args(parser.parse_args(["--synthetic", "--backbone", "vit_large_patch16_dinov3"]))
+    assert (args.preset, args.encoder_kwargs) == ("vit_l", None)  # an explicit backbone replaces the tiny one
+    real = train_ms2.resolve_args(parser.parse_args(["--data-root", ".", "--mode", "stereo"]))
+    assert (real.img_size, real.epochs, real.batch_size, real.lr, real.max_steps) == ((256, 640), 40, 4, 1e-4, 5000)
+    assert real.backbone == real.teacher_backbone == "vit_base_patch16_dinov3" and real.preset == "vit_b"
+
+
+def test_clear_errors(mono_run: dict, tmp_path: Path) -> None:
+    root = str(mono_run["root"])
+    with pytest.raises(ValueError, match="--data-root PATH"):
+        train_ms2.main(["--epochs", "1"])
+    with pytest.raises(FileNotFoundError, match="--data-root"):
+        train_ms2.main(["--data-root", str(tmp_path / "missing")])
+    with pytest.raises(ValueError, match="--eval-only needs --checkpoint"):
+        train_ms2.main(["--data-root", root, "--eval-only"])
+    with pytest.raises(ValueError, match="no alignment term"):
+        train_ms2.main(["--data-root", root, "--no-map", "--no-latent"])
+    with pytest.raises(ValueError, match="multiples of 16"):
+        train_ms2.main(["--data-root", root, "--img-size", "30", "64"])
+    with pytest.raises(FileNotFoundError, match="--weights"):
+        train_ms2.main(["--data-root", root, "--weights", str(tmp_path / "none.pt")])
+    with pytest.raises(ValueError, match="holds a mono model"):
+        train_ms2.main(["--eval-only", "--checkpoint", str(mono_run["out"] / "student.pt"), "--mode", "stereo",
+                        "--data-root", root])  # fmt: skip
+    junk = tmp_path / "junk.pt"
+    torch.save({"weights": torch.zeros(1)}, junk)
+    with pytest.raises(ValueError, match="not a checkpoint of examples/train_ms2.py"):
+        train_ms2.main(["--eval-only", "--checkpoint", str(junk), "--data-root", root])
+    with pytest.raises(ValueError, match="--resume needs last.pt or best.pt"):
+        train_ms2.main(["--resume", str(mono_run["out"] / "student.pt"), "--data-root", root,
+                        "--output-dir", str(tmp_path / "r")])  # fmt: skip
+    (tmp_path / "real").mkdir()
+    (tmp_path / "real" / "train_list.txt").write_text("seq\n")
+    with pytest.raises(ValueError, match="refusing to overwrite"):
+        train_ms2.main(["--synthetic", "--data-root", str(tmp_path / "real"), "--output-dir", str(tmp_path / "o")])
+    with pytest.raises(SystemExit):
+        train_ms2.main(["--verification", "sometimes"])  # argparse: not one of the choices
+
+
+def test_profile_counts_params_flops_and_time(tmp_path: Path) -> None:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    flags = ["--profile", "--preset", "tiny", "--backbone", "vit_small_patch16_dinov3", "--output-dir", str(tmp_path)]
+    stdout = run([*flags, "--img-size", "32", "64"])
+    assert "M parameters" in stdout and "FLOPs" in stdout and "ms per image" in stdout
+    got = json.loads((tmp_path / "profile.json").read_text())
+    model = build_mscrf("tiny", img_size=(32, 64)).eval()
+    assert got["params_m"] == pytest.approx(sum(p.numel() for p in model.parameters()) / 1e6, rel=1e-12)
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:  # one image through the whole thermal model
+        model(torch.randn(1, 3, 32, 64))
+    assert got["flops_g"] == pytest.approx(counter.get_total_flops() / 1e9, rel=1e-9)
+    assert got["macs_g"] == pytest.approx(got["flops_g"] / 2) and got["ms_per_image"] > 0
+    # The encoder alone, counted by hand (2 FLOPs a multiply-add): 4 blocks of qkv + proj + MLP 4x and attention
+    # over 8 patch + 5 prefix tokens; the decoder comes on top.
+    n, d = 8 + 5, 64
+    encoder = 4 * (2 * n * (4 * d * d + 8 * d * d) + 2 * 2 * n * n * d)
+    assert got["flops_g"] * 1e9 > encoder
+    run([*flags, "--img-size", "32", "64", "--mode", "stereo"])
+    stereo = json.loads((tmp_path / "profile.json").read_text())
+    assert stereo["params_m"] > got["params_m"] and stereo["flops_g"] > got["flops_g"]  # two views, cost volumes
