@@ -1,9 +1,10 @@
 """Shared measuring helpers for the benchmark scripts: median wall time, peak memory, saved-for-backward bytes.
 
 Peak memory is what the measured callable holds at once on top of its inputs: on CUDA from the allocator's peak
-statistics, on the CPU from the process's peak resident set (see ``peak_bytes``). Saved-for-backward bytes are the
-distinct storages that autograd keeps for the backward pass, counted with ``torch.autograd.graph.saved_tensors_hooks``
-(inputs, kept alive anyway, are excluded, so the number is what the loss adds).
+statistics, on the CPU from the profiler's record of every allocation and free (see ``peak_bytes``).
+Saved-for-backward bytes are the distinct storages that autograd keeps for the backward pass, counted with
+``torch.autograd.graph.saved_tensors_hooks`` (inputs, kept alive anyway, are excluded: the number is what the loss
+adds).
 """
 
 from __future__ import annotations
@@ -39,53 +40,36 @@ def interleaved_medians(
     return {name: statistics.median(values) for name, values in times.items()}
 
 
-_MMAP_FIXED = False
-
-
-def _fix_malloc_mmap_threshold() -> None:
-    """Make glibc serve every allocation of 64 KiB or more with its own mmap, returned to the system when freed.
-
-    By default glibc raises its mmap threshold after large frees and keeps such memory in the heap, so the resident
-    set would not fall when tensors are freed; with the threshold fixed, resident memory follows live tensors.
-    """
-    global _MMAP_FIXED
-    if not _MMAP_FIXED:
-        import ctypes
-
-        M_MMAP_THRESHOLD = -3
-        ctypes.CDLL("libc.so.6").mallopt(M_MMAP_THRESHOLD, 64 * 1024)
-        _MMAP_FIXED = True
-
-
-def _proc_status_bytes(key: str) -> int:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith(key + ":"):
-                return int(line.split()[1]) * 1024
-    raise RuntimeError(f"{key} not in /proc/self/status")
-
-
 def peak_bytes(fn: Callable[[], object], *, device: torch.device) -> int:
-    """Most memory ``fn()`` holds at once beyond what was live before it (its inputs), in bytes.
+    """Most memory ``fn()`` allocates and holds at once beyond what was live before it (its inputs), in bytes.
 
-    CUDA: ``torch.cuda.max_memory_allocated`` around the call. CPU (Linux): the peak resident set (``VmHWM``, reset
-    through ``/proc/self/clear_refs``) minus the resident set before the call, with glibc's mmap threshold fixed so
-    freed tensors leave the resident set at once.
+    CUDA: ``torch.cuda.max_memory_allocated`` around the call. CPU: every allocation and free of the call, recorded
+    by the profiler (``profile_memory=True``), in time order; the peak of their running sum. Frees of memory
+    allocated before the call are not counted.
     """
     fn()  # warm up: one-time allocations (thread pools, caches) are not the call's memory
+    sync(device)
     if device.type == "cuda":
-        sync(device)
         torch.cuda.reset_peak_memory_stats(device)
         before = torch.cuda.memory_allocated(device)
         fn()
         sync(device)
         return torch.cuda.max_memory_allocated(device) - before
-    _fix_malloc_mmap_threshold()
-    with open("/proc/self/clear_refs", "w") as f:
-        f.write("5")  # reset VmHWM to the current resident set
-    before = _proc_status_bytes("VmRSS")
-    fn()
-    return max(_proc_status_bytes("VmHWM") - before, 0)
+    from torch._C._profiler import _EventType
+
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], profile_memory=True) as prof:
+        fn()
+    records, stack = [], list(prof.profiler.kineto_results.experimental_event_tree())
+    while stack:
+        node = stack.pop()
+        stack.extend(node.children)
+        if node.tag == _EventType.Allocation and node.extra_fields.device.type == torch.device("cpu").type:
+            records.append((node.start_time_ns, node.extra_fields.alloc_size))
+    running = peak = 0
+    for _, size in sorted(records):
+        running += size
+        peak = max(peak, running)
+    return peak
 
 
 def saved_bytes(forward: Callable[[], torch.Tensor], *, exclude: tuple[torch.Tensor, ...]) -> int:

@@ -38,8 +38,8 @@ def naive_correlation(student: torch.Tensor, teacher: torch.Tensor, mode: str) -
 
 
 def naive_positions_bytes(b: int, c: int, h: int, w: int) -> int:
-    # gram_s, gram_t, their difference and its square at (B, C, HW, HW) float32, plus the backward's gradients
-    return 6 * b * c * (h * w) ** 2 * 4
+    # gram_s, gram_t, their difference and its square at (B, C, HW, HW) float32 (measured: 9.4 GiB at (2, 768, 16, 40))
+    return 4 * b * c * (h * w) ** 2 * 4
 
 
 def step_of(fn, student, teacher):
@@ -60,7 +60,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--repeats", type=int, default=7)
-    parser.add_argument("--naive-budget-gib", type=float, default=12.0, help="largest naive positions run")
+    parser.add_argument("--naive-budget-gib", type=float, default=16.0, help="largest naive positions run")
     args = parser.parse_args()
     device = torch.device(args.device)
     torch.manual_seed(0)
