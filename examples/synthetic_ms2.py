@@ -6,7 +6,8 @@ same scene is rendered by four pinhole cameras laid out as the MS^2 rig:
 
 - the thermal stereo pair (left = the world frame, right shifted by the 0.3039 m baseline, rectified), 16-bit PNGs of
   raw counts around 3000-6000: a smooth temperature per object with a vertical gradient, a face offset, a mild
-  distance falloff, little texture (fixed in world coordinates, so the two views agree) and sensor noise;
+  distance falloff, a faint surface texture (fixed in world coordinates, so the two views agree; its fine 0.2-0.25 m
+  component is what stereo matching can lock onto) and sensor noise;
 - the RGB stereo pair, a separate rig about 0.66 m and a few degrees away from the thermal one (so RGB is not
   pixel-aligned with thermal, as in MS^2), 8-bit PNGs: textured road, lane markings, grass, coloured boxes with
   windows or stripes, Lambertian sun light; ``night`` is dark and low-contrast (headlights only), ``rain`` overcast,
@@ -398,7 +399,7 @@ def _per_box(values: np.ndarray, hits: RayHits) -> np.ndarray:
 def render_thermal(
     scene: Scene, camera: Camera, hits: RayHits, rng: np.random.Generator, *, noise: float = 12.0
 ) -> np.ndarray:
-    """Raw thermal counts, ``(H, W)`` uint16: smooth per-object temperatures, little texture, sensor noise.
+    """Raw thermal counts, ``(H, W)`` uint16: smooth per-object temperatures, a faint texture, sensor noise.
 
     The temperature is a function of the world point (plus a mild falloff with this camera's distance), so two
     cameras see the same values on the same surface; only the noise (``noise`` counts std and a column pattern)
@@ -408,11 +409,14 @@ def render_thermal(
     seed = scene.texture_seed
     sky, ground_near = scene.sky_temperature, scene.ground_temperature
     # Ground: apparent temperature falls towards the reflected sky at grazing angles (far away), plus a faint
-    # world-fixed pattern (patches of sun, wet and dry asphalt).
+    # world-fixed pattern (patches of sun, wet and dry asphalt; the 0.25 m one is grain that stereo can match:
+    # without it a pure matching network reached only 0.19 val AbsRel against 0.13 with it, docs/ms2.md).
     z = np.where(np.isfinite(hits.depth), hits.depth, 0.0)
     ground = sky + (ground_near - sky) * (0.55 + 0.45 * np.exp(-z / 25.0))
-    ground += 80.0 * _value_noise(p[..., 0], p[..., 2], 2.5, seed) + 35.0 * _value_noise(
-        p[..., 0], p[..., 2], 0.7, seed + 1
+    ground += (
+        80.0 * _value_noise(p[..., 0], p[..., 2], 2.5, seed)
+        + 35.0 * _value_noise(p[..., 0], p[..., 2], 0.7, seed + 1)
+        + 60.0 * _value_noise(p[..., 0], p[..., 2], 0.25, seed + 3)
     )
     temperature = np.where(hits.surface == 0, ground, sky)
     if scene.num_boxes:
@@ -424,6 +428,7 @@ def render_thermal(
             + _per_box(scene.box_gradient, hits) * rel
             + _per_box(scene.box_side_offset, hits) * (np.abs(hits.normals[..., 0]) > 0.5)
             + 20.0 * _value_noise(u, v, 0.5, seed + 2)
+            + 50.0 * _value_noise(u, v, 0.2, seed + 4)
         )
         temperature = np.where(hits.surface >= 1, box, temperature)
     # Air between the camera and the surface pulls the reading towards an ambient level (stronger in rain).
