@@ -21,13 +21,19 @@ encoder by a DINOv3 ViT. This file builds that network from public descriptions 
 - **Stereo** (:class:`MSCRFStereo`, MSCRF's stereo network): encoder and decoder shared by both views; one encoder
   call on ``torch.cat([left, right])`` (left first, so hooks capture both views); at each scale an L1 cost volume
   (:func:`build_cost_volume`) with ``max_disp / stride`` bins (6, 12, 24, 48 for 192) joins the CRF input: at 1/32
-  it is built from the PPM outputs and concatenated to the values (as MSCRF), at 1/16, 1/8, 1/4 from the
-  reassembled encoder features and concatenated to the query/key input. A disparity head per scale (conv-norm-
-  ReLU-conv) gives learned logits over the bins; softmax and expectation (:func:`soft_argmin`) give the
+  concatenated to the values (as MSCRF), at 1/16, 1/8, 1/4 to the query/key input. A disparity head per scale
+  (conv-norm-ReLU-conv) gives learned logits over the bins; softmax and expectation (:func:`soft_argmin`) give the
   disparity in that scale's pixels, upsampled bilinearly to the input size and multiplied by the upsampling
-  factor. The mono path of the same network uses left-left volumes. ``forward(left, right, baseline, fx)``
-  returns a dict (see :meth:`MSCRFStereo.forward`); the loss is :func:`mono_stereo_loss`
-  (``0.5 * mono + 1.0 * stereo``, each :func:`stereo_loss`: smooth-L1 on disparity, weights 0.5/0.5/0.7/1.0).
+  factor. The mono path of the same network uses left-left volumes.
+  **Deviation** (``matching_features="stem"``, the default): the volumes compare the maps of a small
+  convolutional :class:`MatchingStem` on the thermal images (shared by both views) instead of the reassembled ViT
+  features, and the finest head also reads a stride-2 volume (2-px steps) through three conv layers
+  (``fine_volume_layers``). MSCRF's Swin features keep stride-4 detail natively; ViT features reassembled from a
+  16-px token grid do not follow an image shift below a patch, where most disparities lie (``docs/ms2.md`` has
+  the measurements). ``matching_features="encoder"`` is MSCRF's design literally (the 1/32 volume from the PPM
+  outputs, the others from the reassembled encoder features). ``forward(left, right, baseline, fx)`` returns a
+  dict (see :meth:`MSCRFStereo.forward`); the loss is :func:`mono_stereo_loss` (``0.5 * mono + 1.0 * stereo``,
+  each :func:`stereo_loss`: smooth-L1 on disparity, weights 0.5/0.5/0.7/1.0).
 
 Everything is configurable through :class:`MSCRFConfig`; presets: ``"vit_s"``, ``"vit_b"`` (the default),
 ``"vit_l"`` (DINOv3 ViT-S/B/L at 256 x 640, max_disp 192) and ``"tiny"`` (a 4-block 64-dim ViT and a small
@@ -67,6 +73,7 @@ __all__ = [
     "MSCRF",
     "MSCRFConfig",
     "MSCRFStereo",
+    "MatchingStem",
     "build_cost_volume",
     "build_encoder",
     "build_mscrf",
@@ -83,6 +90,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 STRIDES: tuple[int, int, int, int] = (4, 8, 16, 32)
+MATCHING_FEATURES = ("stem", "encoder")
 _DINOV3_LAYERS = {12: (2, 5, 8, 11), 24: (4, 11, 17, 23)}
 
 
@@ -119,6 +127,16 @@ class MSCRFConfig:
         stereo: build :class:`MSCRFStereo` (through :func:`build_mscrf`).
         max_disp: largest disparity in input pixels (stereo), a multiple of 32; bins per scale ``max_disp / s``
             (6, 12, 24, 48 for 192). Scale it with the input width (192 at 640 px; the tiny preset: 64 at 160 px).
+        matching_features: what the cost volumes compare (stereo): ``"stem"`` (default) the maps of a small
+            convolutional :class:`MatchingStem` on the thermal images, plus a fine volume for the finest head;
+            ``"encoder"`` MSCRF's design literally: the reassembled ViT features, the PPM output at 1/32, no stem
+            and no fine volume. ViT features are reassembled from a 16-px token grid and do not follow a shift of
+            the image by less than a patch, while most disparities are smaller than a patch (``docs/ms2.md``).
+        stem_dims: channels of the matching stem's maps at strides 2, 4, 8, 16, 32 (``"stem"`` only).
+        fine_volume_layers: 3x3 conv-norm-ReLU layers that turn the fine cost volume (the stem's stride-2 maps,
+            2-px disparity steps, ``max_disp / 2`` bins, folded to 1/4 by space-to-depth) into features that the
+            finest disparity head reads with the CRF output (``"stem"`` only); 0 = no fine volume.
+        fine_volume_dim: channels of those layers.
     """
 
     encoder: str = "vit_base_patch16_dinov3"
@@ -138,9 +156,13 @@ class MSCRFConfig:
     min_depth: float = 1e-3
     stereo: bool = False
     max_disp: int = 192
+    matching_features: str = "stem"
+    stem_dims: tuple[int, int, int, int, int] = (32, 32, 48, 64, 96)
+    fine_volume_layers: int = 3
+    fine_volume_dim: int = 32
 
     def __post_init__(self) -> None:
-        for name in ("img_size", "layers", "feature_dims", "pool_scales", "crf_dims", "crf_heads"):
+        for name in ("img_size", "layers", "feature_dims", "pool_scales", "crf_dims", "crf_heads", "stem_dims"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, tuple):
                 setattr(self, name, tuple(value))  # lists from JSON / checkpoints
@@ -189,6 +211,19 @@ class MSCRFConfig:
         need(
             self.max_disp >= 32 and self.max_disp % 32 == 0,
             f"max_disp must be a positive multiple of 32, got {self.max_disp}",
+        )
+        need(
+            self.matching_features in MATCHING_FEATURES,
+            f"matching_features must be one of {MATCHING_FEATURES}, got {self.matching_features!r}",
+        )
+        need(
+            len(self.stem_dims) == 5 and all(int(d) > 0 for d in self.stem_dims),
+            f"stem_dims must be 5 positive ints (strides 2, 4, 8, 16, 32), got {self.stem_dims}",
+        )
+        need(
+            self.fine_volume_layers >= 0 and self.fine_volume_dim > 0,
+            f"fine_volume_layers must be >= 0 and fine_volume_dim > 0, got {self.fine_volume_layers}, "
+            f"{self.fine_volume_dim}",
         )
 
     @property
@@ -243,6 +278,7 @@ PRESETS: dict[str, MSCRFConfig] = {
         crf_dims=(64, 64, 32, 32),
         crf_heads=(4, 4, 2, 2),
         max_disp=64,  # 192 px at 640 wide is 48 at 160: the next multiple of 32; bins (2, 4, 8, 16)
+        stem_dims=(16, 16, 24, 32, 48),
     ),
 }
 
@@ -385,12 +421,66 @@ def _norm2d(kind: str, channels: int) -> nn.Module:
     return nn.Identity()
 
 
-def _conv_norm_relu(cin: int, cout: int, kernel: int, norm: str) -> nn.Sequential:
+def _conv_norm_relu(cin: int, cout: int, kernel: int, norm: str, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(
-        nn.Conv2d(cin, cout, kernel, padding=kernel // 2, bias=norm == "none"),
+        nn.Conv2d(cin, cout, kernel, stride=stride, padding=kernel // 2, bias=norm == "none"),
         _norm2d(norm, cout),
         nn.ReLU(inplace=True),
     )
+
+
+class MatchingStem(nn.Module):
+    """Convolutional maps at strides 2, 4, 8, 16, 32 for the stereo cost volumes, shared by both views.
+
+    Level 0 (stride 2): 3x3 conv-norm-ReLU at full resolution, a stride-2 one, another one, and a plain 3x3 conv.
+    Each further level: ReLU, a stride-2 3x3 conv-norm-ReLU and a plain 3x3 conv. A map depends on a small
+    neighbourhood of its pixel (receptive field 13 px at stride 2) and follows a shift of the image by a multiple
+    of its stride exactly; ViT tokens reassembled from a 16-px grid do neither below a patch. The maps end
+    without a ReLU: an L1 cost of rectified features would find many equal zeros.
+
+    Args:
+        dims: channels at strides 2, 4, 8, 16, 32.
+        norm: ``"batch"``, ``"group"`` or ``"none"`` (as the rest of the network).
+
+    Shape:
+        ``forward(x)``: (B, C, H, W) -> 5 maps ``(B, dims[i], ceil(H / 2^(i+1)), ceil(W / 2^(i+1)))``.
+
+    Example:
+        >>> stem = MatchingStem((8, 8, 16, 16, 32), "group").eval()
+        >>> [tuple(f.shape[1:]) for f in stem(torch.randn(1, 3, 64, 160))]
+        [(8, 32, 80), (8, 16, 40), (16, 8, 20), (16, 4, 10), (32, 2, 5)]
+    """
+
+    def __init__(self, dims: Sequence[int], norm: str, *, in_channels: int = 3) -> None:
+        super().__init__()
+        dims = [int(d) for d in dims]
+        if len(dims) != 5 or min(dims) < 1:
+            raise ValueError(f"MatchingStem needs 5 positive dims (strides 2, 4, 8, 16, 32), got {dims}")
+        first = dims[0]
+        stages = [
+            nn.Sequential(
+                *_conv_norm_relu(in_channels, first, 3, norm),
+                *_conv_norm_relu(first, first, 3, norm, stride=2),
+                *_conv_norm_relu(first, first, 3, norm),
+                nn.Conv2d(first, first, 3, padding=1),
+            )
+        ]
+        for i in range(1, 5):
+            stages.append(
+                nn.Sequential(
+                    nn.ReLU(),
+                    *_conv_norm_relu(dims[i - 1], dims[i], 3, norm, stride=2),
+                    nn.Conv2d(dims[i], dims[i], 3, padding=1),
+                )
+            )
+        self.levels = nn.ModuleList(stages)
+
+    def forward(self, x: Tensor) -> list[Tensor]:
+        maps = []
+        for level in self.levels:
+            x = level(x)
+            maps.append(x)
+        return maps
 
 
 class Reassemble(nn.Module):
@@ -712,14 +802,32 @@ class MSCRF(_MSCRFBase):
 
 
 class DisparityHead(nn.Module):
-    """Learned logits over ``bins`` disparities (conv-norm-ReLU-conv), read out by :func:`soft_argmin`."""
+    """Learned logits over ``bins`` disparities (conv-norm-ReLU-conv), read out by :func:`soft_argmin`.
 
-    def __init__(self, in_dim: int, bins: int, norm: str) -> None:
+    With ``fine_layers > 0`` the head also reads a fine cost volume (``fine_in`` channels at this head's
+    resolution) through ``fine_layers`` conv-norm-ReLU layers of ``fine_dim`` channels, concatenated with its
+    input before the logits.
+    """
+
+    def __init__(
+        self, in_dim: int, bins: int, norm: str, *, fine_in: int = 0, fine_layers: int = 0, fine_dim: int = 32
+    ) -> None:
         super().__init__()
+        self.fine: nn.Sequential | None = None
+        if fine_layers > 0:
+            layers = [*_conv_norm_relu(fine_in, fine_dim, 3, norm)]
+            for _ in range(fine_layers - 1):
+                layers += [*_conv_norm_relu(fine_dim, fine_dim, 3, norm)]
+            self.fine = nn.Sequential(*layers)
+            in_dim += fine_dim
         self.logits = nn.Sequential(*_conv_norm_relu(in_dim, in_dim, 3, norm), nn.Conv2d(in_dim, bins, 3, padding=1))
 
-    def forward(self, x: Tensor, size: Sequence[int]) -> Tensor:
+    def forward(self, x: Tensor, size: Sequence[int], fine_volume: Tensor | None = None) -> Tensor:
         """(B, C, h, w) -> disparity (B, 1, H, W) in input pixels (bins in units of this scale's pixels)."""
+        if self.fine is not None:
+            if fine_volume is None:
+                raise ValueError("this disparity head reads a fine cost volume: pass fine_volume")
+            x = torch.cat([x, self.fine(fine_volume)], dim=1)
         disp = soft_argmin(self.logits(x), dim=1)
         factor = size[-1] / disp.shape[-1]
         return F.interpolate(disp, size=tuple(size), mode="bilinear", align_corners=False) * factor
@@ -770,24 +878,49 @@ class MSCRFStereo(_MSCRFBase):
         if not config.stereo:
             config = dataclasses.replace(config, stereo=True)
         super().__init__(config, weights=weights, pretrained=pretrained)
+        cfg = self.config
+        # "stem": the stem's stride-2 map feeds the fine volume, its coarser maps the four volumes.
+        use_stem = cfg.matching_features == "stem"
+        self.stem = MatchingStem(cfg.stem_dims, cfg.norm) if use_stem else None
+        fine = {
+            "fine_in": 2 * cfg.max_disp,  # max_disp / 2 bins at stride 2, space-to-depth 2x2 -> 4x the bins
+            "fine_layers": cfg.fine_volume_layers if use_stem else 0,
+            "fine_dim": cfg.fine_volume_dim,
+        }
         self.disp_heads = nn.ModuleList(
-            DisparityHead(self.config.crf_dims[i], self.config.disparity_bins[i], self.config.norm) for i in range(4)
+            DisparityHead(cfg.crf_dims[i], cfg.disparity_bins[i], cfg.norm, **(fine if i == 3 else {}))
+            for i in range(4)
         )
 
+    def _matching(self, x: Tensor, feats: Sequence[Tensor], ppm: Tensor) -> tuple[list[Tensor], Tensor | None]:
+        """The maps the four volumes compare (strides 4, 8, 16, 32) and the fine (stride-2) map or None."""
+        if self.stem is None:
+            return [feats[0], feats[1], feats[2], ppm], None  # MSCRF: the 1/32 volume is of the PPM outputs
+        stem = self.stem(x)
+        return stem[1:], (stem[0] if self.config.fine_volume_layers > 0 else None)
+
     def _decode(
-        self, feats_l: Sequence[Tensor], feats_r: Sequence[Tensor], ppm_l: Tensor, ppm_r: Tensor, size: Sequence[int]
+        self,
+        feats: Sequence[Tensor],
+        ppm: Tensor,
+        match: tuple[Sequence[Tensor], Sequence[Tensor]],
+        fine: tuple[Tensor, Tensor] | None,
+        size: Sequence[int],
     ) -> list[Tensor]:
-        """Four full-resolution disparities, coarse to fine, from left queries and left-vs-``r`` volumes."""
+        """Four full-resolution disparities, coarse to fine: CRF stages on the left view's features (``feats``,
+        strides 4 to 32, and its PPM output), each with the cost volume of its scale from ``match`` (left maps,
+        other-view maps; strides 4 to 32), the finest head also with the fine volume of ``fine`` (left, other)."""
         bins = self.config.disparity_bins
-        f4, f8, f16, f32 = feats_l
-        r4, r8, r16, _ = feats_r
-        value = torch.cat([ppm_l, build_cost_volume(ppm_l, ppm_r, bins[0])], dim=1)
-        e = self.crf[0](f32, value)
+        f4, f8, f16, f32 = feats
+        vols = [build_cost_volume(ml, mr, n) for ml, mr, n in zip(match[0][::-1], match[1][::-1], bins, strict=True)]
+        e = self.crf[0](f32, torch.cat([ppm, vols[0]], dim=1))
         disps = [self.disp_heads[0](e, size)]
-        for i, (fl, fr) in enumerate(((f16, r16), (f8, r8), (f4, r4)), start=1):
-            feature = torch.cat([fl, build_cost_volume(fl, fr, bins[i])], dim=1)
-            e = self.crf[i](feature, self.shuffle(e))
-            disps.append(self.disp_heads[i](e, size))
+        for i, fl in enumerate((f16, f8, f4), start=1):
+            e = self.crf[i](torch.cat([fl, vols[i]], dim=1), self.shuffle(e))
+            fine_volume = None
+            if i == 3 and fine is not None:
+                fine_volume = F.pixel_unshuffle(build_cost_volume(fine[0], fine[1], self.config.max_disp // 2), 2)
+            disps.append(self.disp_heads[i](e, size, fine_volume))
         return disps
 
     def _outputs(self, prefix: str, disps: list[Tensor], baseline: Any, fx: Any) -> dict[str, Any]:
@@ -807,35 +940,45 @@ class MSCRFStereo(_MSCRFBase):
             )
         b = left.shape[0]
         size = left.shape[-2:]
-        # One encoder call on both views (left first) so block hooks capture the pair; PPM shared likewise.
-        feats = self.encode(torch.cat([left, right], dim=0))
+        # One encoder call on both views (left first) so block hooks capture the pair; PPM and stem shared likewise.
+        pair = torch.cat([left, right], dim=0)
+        feats = self.encode(pair)
         ppm = self.ppm(feats[3])
-        feats_l = [f[:b] for f in feats]
-        feats_r = [f[b:] for f in feats]
-        ppm_l, ppm_r = ppm[:b], ppm[b:]
+        match, fine = self._matching(pair, feats, ppm)
+        feats_l, ppm_l = [f[:b] for f in feats], ppm[:b]
+        match_l, match_r = [m[:b] for m in match], [m[b:] for m in match]
+        fine_l, fine_r = (fine[:b], fine[b:]) if fine is not None else (None, None)
         if with_mono:
             # The stereo and the left-left (mono) path share every weight: run them as one batch of 2B.
             def both(x: Tensor) -> Tensor:
                 return torch.cat([x, x], dim=0)
 
+            def other(left_map: Tensor, right_map: Tensor) -> Tensor:
+                return torch.cat([right_map, left_map], dim=0)  # right for the stereo half, left for the mono half
+
             disps = self._decode(
                 [both(f) for f in feats_l],
-                [torch.cat([fr, fl], dim=0) for fl, fr in zip(feats_l, feats_r, strict=True)],
                 both(ppm_l),
-                torch.cat([ppm_r, ppm_l], dim=0),
+                ([both(m) for m in match_l], [other(ml, mr) for ml, mr in zip(match_l, match_r, strict=True)]),
+                (both(fine_l), other(fine_l, fine_r)) if fine is not None else None,
                 size,
             )
             out = self._outputs("", [d[:b] for d in disps], baseline, fx)
             out.update(self._outputs("mono_", [d[b:] for d in disps], baseline, fx))
             return out
-        return self._outputs("", self._decode(feats_l, feats_r, ppm_l, ppm_r, size), baseline, fx)
+        fine_pair = (fine_l, fine_r) if fine is not None else None
+        disps = self._decode(feats_l, ppm_l, (match_l, match_r), fine_pair, size)
+        return self._outputs("", disps, baseline, fx)
 
     def forward_mono(self, left: Tensor, baseline: float | Tensor, fx: float | Tensor) -> dict[str, Any]:
         """The mono (left-left volume) path alone; returns ``mono_disparity``, ``mono_disparities``, ``mono_depth``."""
         left = self._check_input(left, "left")
         feats = self.encode(left)
         ppm = self.ppm(feats[3])
-        return self._outputs("mono_", self._decode(feats, feats, ppm, ppm, left.shape[-2:]), baseline, fx)
+        match, fine = self._matching(left, feats, ppm)
+        fine_pair = (fine, fine) if fine is not None else None
+        disps = self._decode(feats, ppm, (match, match), fine_pair, left.shape[-2:])
+        return self._outputs("mono_", disps, baseline, fx)
 
 
 def build_mscrf(

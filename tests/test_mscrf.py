@@ -15,6 +15,7 @@ from mscrf import (  # noqa: E402  (examples/ is put on sys.path by conftest.py)
     MSCRF,
     PRESETS,
     CRFBlock,
+    MatchingStem,
     MSCRFConfig,
     MSCRFStereo,
     build_cost_volume,
@@ -129,9 +130,10 @@ def test_gradients_reach_encoder_and_decoder_mono() -> None:
     _assert_all_grads(model)
 
 
-def test_gradients_reach_encoder_and_decoder_stereo() -> None:
+@pytest.mark.parametrize("matching", ["stem", "encoder"])
+def test_gradients_reach_encoder_and_decoder_stereo(matching: str) -> None:
     torch.manual_seed(2)
-    model = MSCRFStereo("tiny").train()
+    model = MSCRFStereo("tiny", matching_features=matching).train()
     baseline, fx = calib(2)
     gt_disp = depth_to_disparity(torch.rand(2, 1, H, W) * 40 + 2, baseline, fx)
     out = model(torch.randn(2, 3, H, W), torch.randn(2, 3, H, W), baseline, fx)
@@ -237,6 +239,49 @@ def test_soft_argmin_subpixel_expectation() -> None:
     two = torch.log(torch.tensor([[0.5, 0.5, 1e-30]], dtype=torch.float64))
     assert soft_argmin(two, dim=-1).item() == pytest.approx(0.5, abs=1e-12)
     assert soft_argmin(torch.zeros(1, 4, 1, 1, dtype=torch.float16)).dtype == torch.float32
+
+
+def test_matching_stem_follows_shifts_by_its_stride() -> None:
+    # Why the stereo volumes use the stem: shifting the image by 8 px shifts each stride-s map (s <= 8) by 8 / s of
+    # its pixels exactly (away from the borders, where the zero padding and the roll's wrap differ).
+    torch.manual_seed(3)
+    stem = MatchingStem((8, 8, 8, 8, 8), "batch").eval()  # running statistics: per-pixel, shift-invariant
+    for module in stem.modules():  # non-trivial running statistics, so the norm layers do something
+        if isinstance(module, torch.nn.BatchNorm2d):
+            module.running_mean.uniform_(-0.5, 0.5)
+            module.running_var.uniform_(0.5, 2.0)
+    x = torch.randn(1, 3, 64, 160, dtype=torch.float64)
+    stem = stem.double()
+    with torch.no_grad():
+        maps, shifted = stem(x), stem(torch.roll(x, 8, dims=-1))
+    assert [m.shape[-1] for m in maps] == [80, 40, 20, 10, 5]
+    for level, stride in enumerate((2, 4, 8)):
+        k, margin = 8 // stride, 48 // stride  # receptive fields stay below 48 px at these levels
+        a, b = maps[level][..., margin:-margin], shifted[level][..., margin + k : maps[level].shape[-1] - margin + k]
+        torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-10)
+        assert not torch.allclose(shifted[level][..., margin:-margin], a, atol=1e-3)  # the maps vary along x
+
+
+def test_stereo_matching_feature_options() -> None:
+    torch.manual_seed(4)
+    left, right = torch.randn(1, 3, H, W), torch.randn(1, 3, H, W)
+    baseline, fx = calib(1)
+    for kwargs in ({}, {"fine_volume_layers": 0}, {"matching_features": "encoder"}):
+        model = MSCRFStereo("tiny", **kwargs).eval()
+        with torch.no_grad():
+            out = model(left, right, baseline, fx)
+        assert out["disparity"].shape == (1, 1, H, W) and torch.isfinite(out["depth"]).all()
+        if kwargs.get("matching_features") == "encoder":  # MSCRF's literal design: no stem, no fine volume
+            assert model.stem is None and model.disp_heads[3].fine is None
+        else:
+            assert len(model.stem.levels) == 5
+            assert (model.disp_heads[3].fine is None) == (kwargs.get("fine_volume_layers") == 0)
+    with pytest.raises(ValueError, match="matching_features must be one of"):
+        MSCRFConfig(matching_features="swin")
+    with pytest.raises(ValueError, match="stem_dims must be 5 positive ints"):
+        MSCRFConfig(stem_dims=(8, 8, 8, 8))
+    with pytest.raises(ValueError, match="fine_volume_layers must be >= 0"):
+        MSCRFConfig(fine_volume_layers=-1)
 
 
 def test_disparity_depth_round_trip_with_calibration() -> None:

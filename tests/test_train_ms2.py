@@ -301,6 +301,12 @@ def test_synthetic_configuration_and_overrides() -> None:
     assert (args.batch_size, args.lr, args.preset) == (3, 2e-4, "tiny")
     args = train_ms2.resolve_args(parser.parse_args(["--synthetic", "--backbone", "vit_large_patch16_dinov3"]))
     assert (args.preset, args.encoder_kwargs) == ("vit_l", None)  # an explicit backbone replaces the tiny one
+    args = train_ms2.resolve_args(parser.parse_args(["--synthetic", "--mode", "stereo"]))
+    assert (args.max_disp, args.matching_features) == (32, None)  # None: the config's default ("stem")
+    config = train_ms2.model_config(
+        train_ms2.resolve_args(parser.parse_args(["--synthetic", "--mode", "stereo", "--matching-features", "encoder"]))
+    )
+    assert (config.stereo, config.max_disp, config.matching_features) == (True, 32, "encoder")
     real = train_ms2.resolve_args(parser.parse_args(["--data-root", ".", "--mode", "stereo"]))
     assert (real.img_size, real.epochs, real.batch_size, real.lr, real.max_steps) == ((256, 640), 40, 4, 1e-4, 5000)
     assert real.backbone == real.teacher_backbone == "vit_base_patch16_dinov3" and real.preset == "vit_b"
