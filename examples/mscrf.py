@@ -1013,7 +1013,9 @@ def build_cost_volume(f_left: Tensor, f_right: Tensor, max_disp: int) -> Tensor:
         max_disp: number of disparities ``d = 0 .. max_disp - 1`` (in this map's pixels).
 
     Returns:
-        (B, max_disp, H, W); a lower cost means a better match.
+        (B, max_disp, H, W); a lower cost means a better match. When an input needs a gradient, backward
+        recomputes one disparity plane at a time and keeps only the inputs (not one |difference| map per
+        disparity): ``benchmarks/bench_cost_volume.py``.
 
     Example:
         >>> f = torch.randn(1, 4, 2, 8)
@@ -1029,9 +1031,45 @@ def build_cost_volume(f_left: Tensor, f_right: Tensor, max_disp: int) -> Tensor:
         )
     if int(max_disp) != max_disp or max_disp < 1:
         raise ValueError(f"max_disp must be a positive integer, got {max_disp}")
+    if torch.is_grad_enabled() and (f_left.requires_grad or f_right.requires_grad):
+        return _L1CostVolume.apply(f_left, f_right, int(max_disp))
+    return _l1_cost_volume(f_left, f_right, int(max_disp))
+
+
+class _L1CostVolume(torch.autograd.Function):
+    """:func:`build_cost_volume` with a backward that recomputes one disparity plane at a time.
+
+    Autograd through the plain loop keeps every plane's ``|difference|`` map, a (B, C, H, W) tensor per disparity
+    (3.2 GiB for the stride-2 volume of a 256 x 640 stereo batch of 4, ``benchmarks/bench_cost_volume.py``); this
+    keeps only the two inputs and holds one plane's difference at a time in backward.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, f_left: Tensor, f_right: Tensor, max_disp: int) -> Tensor:
+        ctx.save_for_backward(f_left, f_right)
+        ctx.max_disp = max_disp
+        return _l1_cost_volume(f_left, f_right, max_disp)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, Tensor, None]:
+        f_left, f_right = ctx.saved_tensors
+        width = f_left.shape[-1]
+        grad = grad / f_left.shape[1]  # the mean over channels
+        grad_left, grad_right = torch.zeros_like(f_left), torch.zeros_like(f_right)
+        for d in range(min(ctx.max_disp, width)):
+            # d |a - b| / da = sign(a - b) (0 at a = b, as torch's abs); planes with x - d < 0 are constant zeros.
+            contribution = (f_left[..., d:] - f_right[..., : width - d]).sign_().mul_(grad[:, d : d + 1, :, d:])
+            grad_left[..., d:] += contribution
+            grad_right[..., : width - d] -= contribution
+        return grad_left, grad_right, None
+
+
+def _l1_cost_volume(f_left: Tensor, f_right: Tensor, max_disp: int) -> Tensor:
+    """The straightforward L1 cost volume of :func:`build_cost_volume` (no checks, no recomputation)."""
     width = f_left.shape[-1]
     planes = [(f_left - f_right).abs().mean(dim=1)]
-    for d in range(1, int(max_disp)):
+    for d in range(1, max_disp):
         if d >= width:
             planes.append(f_left.new_zeros(planes[0].shape))
             continue

@@ -228,6 +228,40 @@ def test_cost_volume_minimum_at_known_shift_and_reference() -> None:
     assert build_cost_volume(left[..., :4], right[..., :4], 6)[:, 4:].abs().sum() == 0  # d >= W: all outside
 
 
+@pytest.mark.parametrize("width", [24, 5])  # 5 < max_disp: planes entirely outside the image
+def test_cost_volume_gradient_matches_the_per_pixel_reference(width: int) -> None:
+    # The backward recomputes one plane at a time (a custom autograd function); autograd through the printed
+    # per-pixel formula is the reference, in float64, also where the two views agree exactly (|0|' = 0).
+    g = torch.Generator().manual_seed(6)
+    max_disp = 8
+    left = torch.randn(2, 5, 3, width, generator=g, dtype=torch.float64)
+    right = torch.randn(2, 5, 3, width, generator=g, dtype=torch.float64)
+    right[..., : width - 3] = left[..., 3:]
+    weight = torch.randn(2, max_disp, 3, width, generator=g, dtype=torch.float64)
+
+    def grads(volume_fn):
+        a, b = left.clone().requires_grad_(), right.clone().requires_grad_()
+        vol = volume_fn(a, b)
+        (vol * weight).sum().backward()
+        return vol.detach(), a.grad, b.grad
+
+    def reference(a, b, n=max_disp):
+        planes, w = [], a.shape[-1]
+        for d in range(n):
+            cols = [torch.zeros_like(a[:, 0, :, 0])] * min(d, w)
+            cols += [(a[..., x] - b[..., x - d]).abs().mean(dim=1) for x in range(d, w)]
+            planes.append(torch.stack(cols, dim=-1))
+        return torch.stack(planes, dim=1)
+
+    for got, want in zip(grads(lambda a, b: build_cost_volume(a, b, max_disp)), grads(reference), strict=True):
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
+    a = torch.randn(1, 2, 2, 6, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(1, 2, 2, 6, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x, y: build_cost_volume(x, y, 4), (a, b))
+    with torch.no_grad():  # no gradient needed: the plain loop, the same values
+        torch.testing.assert_close(build_cost_volume(a, b, 4), reference(a, b, 4), rtol=0, atol=1e-12)
+
+
 def test_soft_argmin_subpixel_expectation() -> None:
     probs = torch.tensor([0.0, 0.1, 0.3, 0.6, 0.0], dtype=torch.float64)  # expectation 0.1 + 0.6 + 1.8 = 2.5
     logits = torch.log(probs + 1e-30).view(1, 5, 1, 1).repeat(2, 1, 3, 4)
