@@ -97,6 +97,17 @@ def human_bytes(n: float) -> str:
     return f"{n:.1f} GiB"
 
 
+def print_table_header(header: str) -> None:
+    """Print a markdown table's header line and its ``|---|`` separator (one cell per column of ``header``)."""
+    print(header)
+    print("|---" * (header.count("|") - 1) + "|")
+
+
+def ratio_cell(numerator: float, denominator: float) -> str:
+    """``"N.Nx"`` for numerator / denominator, ``"-"`` where the denominator is 0 (nothing to compare with)."""
+    return f"{numerator / denominator:.1f}x" if denominator else "-"
+
+
 def machine_description() -> str:
     import os
     import platform

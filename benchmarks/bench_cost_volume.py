@@ -18,7 +18,15 @@ import sys
 from pathlib import Path
 
 import torch
-from _measure import human_bytes, interleaved_medians, machine_description, peak_bytes, saved_bytes
+from _measure import (
+    human_bytes,
+    interleaved_medians,
+    machine_description,
+    peak_bytes,
+    print_table_header,
+    ratio_cell,
+    saved_bytes,
+)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 from mscrf import _l1_cost_volume, build_cost_volume  # noqa: E402
@@ -67,7 +75,7 @@ def row(name, size, device, repeats):
         memory[label] = (peak, saved_bytes(lambda fn=fn: fn(left, right), exclude=(left, right)))
     for i in range(2):
         cells += [human_bytes(memory["ours"][i]), human_bytes(memory["plain"][i])]
-        cells.append(f"{memory['plain'][i] / memory['ours'][i]:.1f}x" if memory["ours"][i] else "-")
+        cells.append(ratio_cell(memory["plain"][i], memory["ours"][i]))
     return "| " + " | ".join(cells) + " |"
 
 
@@ -83,8 +91,7 @@ def main() -> None:
         "| volume | (B, C, H, W) | bins | ours ms | plain ms | speed-up | ours peak | plain peak "
         "| peak ratio | ours saved | plain saved | saved ratio |"
     )
-    print(header)
-    print("|---" * (header.count("|") - 1) + "|")
+    print_table_header(header)
     for name, size in SIZES.items():
         print(row(name, size, device, args.repeats), flush=True)
 

@@ -15,7 +15,15 @@ from __future__ import annotations
 import argparse
 
 import torch
-from _measure import human_bytes, interleaved_medians, machine_description, peak_bytes, saved_bytes
+from _measure import (
+    human_bytes,
+    interleaved_medians,
+    machine_description,
+    peak_bytes,
+    print_table_header,
+    ratio_cell,
+    saved_bytes,
+)
 
 from thermo_distill.functional import correlation_loss
 
@@ -69,8 +77,7 @@ def main() -> None:
         "| (B, C, H, W) | mode | ours ms | naive ms | speed-up | ours peak | naive peak | peak ratio "
         "| ours saved | naive saved | saved ratio |"
     )
-    print(header)
-    print("|---" * (header.count("|") - 1) + "|")
+    print_table_header(header)
     for full_size in SIZES:
         for mode in MODES:
             sizes = [full_size]
@@ -110,10 +117,10 @@ def row(size, mode, device, repeats, run_naive):
         f"{times['naive'] / times['ours']:.1f}x",
         human_bytes(p_ours),
         human_bytes(p_naive),
-        f"{p_naive / max(p_ours, 1):.1f}x",
+        ratio_cell(p_naive, p_ours),
         human_bytes(s_ours),
         human_bytes(s_naive),
-        f"{s_naive / max(s_ours, 1):.1f}x",
+        ratio_cell(s_naive, s_ours),
     ]
     return "| " + " | ".join(cells) + " |"
 

@@ -59,6 +59,7 @@ if _EXAMPLES not in sys.path:  # the sibling example modules, when run as a scri
 
 from ms2 import MS2Dataset  # noqa: E402
 from mscrf import (  # noqa: E402
+    MATCHING_FEATURES,
     MSCRFConfig,
     build_encoder,
     build_mscrf,
@@ -221,7 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument(
         "--matching-features",
-        choices=("stem", "encoder"),
+        choices=MATCHING_FEATURES,
         default=None,
         help="stereo: features of the cost volumes, a small conv stem on the thermal image or the reassembled ViT "
         "features (MSCRF's literal design) [stem]",
