@@ -89,6 +89,11 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
+_EXAMPLES = str(Path(__file__).resolve().parent)
+if _EXAMPLES not in sys.path:  # the sibling encoder_weights module, however this file is imported
+    sys.path.insert(0, _EXAMPLES)
+import encoder_weights as _encoder_weights  # noqa: E402
+
 STRIDES: tuple[int, int, int, int] = (4, 8, 16, 32)
 MATCHING_FEATURES = ("stem", "encoder")
 _DINOV3_LAYERS = {12: (2, 5, 8, 11), 24: (4, 11, 17, 23)}
@@ -330,81 +335,9 @@ def build_encoder(name: str, *, img_size: Sequence[int], pretrained: bool = Fals
     return encoder
 
 
-@dataclass
-class EncoderLoadReport:
-    """What :func:`load_encoder_weights` did: the path, how many tensors loaded, and the keys left out."""
-
-    path: str
-    loaded: int
-    missing_keys: list[str]
-    unexpected_keys: list[str]
-
-    def __str__(self) -> str:
-        return (
-            f"encoder weights {self.path}: {self.loaded} tensors loaded, {len(self.missing_keys)} missing "
-            f"{self.missing_keys[:5]}, {len(self.unexpected_keys)} unexpected {self.unexpected_keys[:5]}"
-        )
-
-
-def _strip_prefix(state: dict[str, Tensor], prefix: str) -> dict[str, Tensor]:
-    if state and all(k.startswith(prefix) for k in state):
-        return {k[len(prefix) :]: v for k, v in state.items()}
-    return state
-
-
-def load_encoder_weights(encoder: nn.Module, path: str | Path) -> EncoderLoadReport:
-    """Load a local checkpoint into a timm encoder with ``strict=False`` and report what did not match.
-
-    Accepts a bare state_dict or a dict holding it under ``"model"``, ``"state_dict"`` or ``"module"``; keys
-    prefixed ``module.`` (DDP) are unwrapped, and a whole-MSCRF state_dict (keys ``encoder.*``) gives its encoder
-    part. The encoder family's timm ``checkpoint_filter_fn`` is applied when there is one, so the original Meta
-    DINOv3 ``.pth`` files load into timm's ``*_dinov3`` models. Missing keys give a warning; a checkpoint of
-    which nothing matches, or with a tensor of the wrong shape, is an error naming the path.
-
-    Example:
-        >>> import tempfile, os
-        >>> enc = build_encoder("vit_small_patch16_dinov3", img_size=(32, 32), embed_dim=32, depth=2, num_heads=2)
-        >>> path = os.path.join(tempfile.mkdtemp(), "enc.pt")
-        >>> torch.save({"model": enc.state_dict()}, path)
-        >>> load_encoder_weights(enc, path).missing_keys
-        []
-    """
-    path = str(path)
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"encoder weights file not found: {path}")
-    obj = torch.load(path, map_location="cpu", weights_only=True)
-    for key in ("model", "state_dict", "module"):
-        if isinstance(obj, Mapping) and key in obj and isinstance(obj[key], Mapping):
-            obj = obj[key]
-    if not isinstance(obj, Mapping) or not all(isinstance(v, Tensor) for v in obj.values()):
-        raise ValueError(f"{path}: expected a state_dict (name -> tensor), possibly under 'model' or 'state_dict'")
-    state = _strip_prefix(dict(obj), "module.")
-    if any(k.startswith("encoder.") for k in state):
-        state = {k[len("encoder.") :]: v for k, v in state.items() if k.startswith("encoder.")}
-    filter_fn = getattr(sys.modules.get(type(encoder).__module__), "checkpoint_filter_fn", None)
-    if callable(filter_fn):
-        try:
-            state = filter_fn(state, encoder)
-        except Exception as err:  # noqa: BLE001 - a filter for another layout; the raw keys are tried instead
-            logger.debug("checkpoint_filter_fn of %s failed (%s); loading the raw keys", type(encoder).__name__, err)
-    own = encoder.state_dict()
-    matched = [k for k in state if k in own]
-    if not matched:
-        raise ValueError(
-            f"{path}: no key matches the encoder {type(encoder).__name__} (checkpoint keys such as "
-            f"{list(state)[:3]}, encoder keys such as {list(own)[:3]})"
-        )
-    try:
-        result = encoder.load_state_dict(state, strict=False)
-    except RuntimeError as err:
-        raise ValueError(f"{path}: could not load into the encoder: {err}") from err
-    # Non-persistent / recomputed buffers (e.g. RoPE tables) are not in state_dict and not reported by torch.
-    report = EncoderLoadReport(path, len(matched), list(result.missing_keys), list(result.unexpected_keys))
-    if report.missing_keys:
-        warnings.warn(str(report), stacklevel=2)
-    else:
-        logger.info("%s", report)
-    return report
+# The strict loader for every real weights format lives in encoder_weights.py (re-exported here).
+EncoderLoadReport = _encoder_weights.EncoderLoadReport
+load_encoder_weights = _encoder_weights.load_encoder_weights
 
 
 # ======================================================================================================================

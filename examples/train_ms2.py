@@ -60,6 +60,7 @@ if _EXAMPLES not in sys.path:  # the sibling example modules, when run as a scri
 from ms2 import MS2Dataset  # noqa: E402
 from mscrf import (  # noqa: E402
     MATCHING_FEATURES,
+    EncoderLoadReport,
     MSCRFConfig,
     build_encoder,
     build_mscrf,
@@ -211,6 +212,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--weights", type=Path, default=None, help="local checkpoint of the student encoder")
     g.add_argument("--teacher-weights", type=Path, default=None, help="local checkpoint of the teacher encoder")
+    g.add_argument(
+        "--allow-partial-weights",
+        action="store_true",
+        default=None,
+        help="load a --weights/--teacher-weights file that does not fit the encoder exactly (tensors missing, or "
+        "non-zero ones dropped) instead of stopping; the counts are printed as a warning",
+    )
     g.add_argument(
         "--pretrained",
         action="store_true",
@@ -377,8 +385,8 @@ def _validate(a: argparse.Namespace) -> None:
     elif a.checkpoint is not None and not a.profile:
         raise ValueError("--checkpoint is read by --eval-only or --profile; to continue training use --resume")
     for flag, path in (("--weights", a.weights), ("--teacher-weights", a.teacher_weights)):
-        if path is not None and not Path(path).is_file():
-            raise FileNotFoundError(f"{flag}: no such file: {path}")
+        if path is not None and not Path(path).exists():  # a file, or a folder holding one (encoder_weights.py)
+            raise FileNotFoundError(f"{flag}: no such file or folder: {path}")
     for flag, path in (("--resume", a.resume), ("--checkpoint", a.checkpoint)):
         if path is not None and not Path(path).is_file():
             raise FileNotFoundError(f"{flag}: no such checkpoint file: {path}")
@@ -606,10 +614,31 @@ def model_config(args: argparse.Namespace) -> MSCRFConfig:
     return MSCRFConfig.preset(args.preset, **overrides)
 
 
+def _load_weights(encoder: nn.Module, path: Path, flag: str, args: argparse.Namespace) -> EncoderLoadReport:
+    """The strict loader with the flag's name in its errors; one printed line per file (rank 0), and a warning
+    with the counts when --allow-partial-weights let a partial load through."""
+    allow = bool(getattr(args, "allow_partial_weights", False))
+    try:
+        report = load_encoder_weights(encoder, path, strict=not allow)
+    except (ValueError, FileNotFoundError) as error:
+        raise type(error)(f"{flag}: {error}") from None
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"{flag}: {report}", flush=True)
+        if report.partial:
+            print(
+                f"WARNING: {flag} loaded only {report.loaded}/{report.expected} encoder tensors "
+                f"({len(report.missing_keys)} missing, {len(report.unexpected_keys)} non-zero file tensors dropped): "
+                "--allow-partial-weights; the rest starts from random weights",
+                flush=True,
+            )
+    return report
+
+
 def build_student(args: argparse.Namespace) -> nn.Module:
-    return build_mscrf(
-        model_config(args), weights=args.weights, pretrained=bool(args.pretrained and args.weights is None)
-    )
+    model = build_mscrf(model_config(args), pretrained=bool(args.pretrained and args.weights is None))
+    if args.weights is not None:
+        model.encoder_load_report = _load_weights(model.encoder, args.weights, "--weights", args)
+    return model
 
 
 def build_teacher(args: argparse.Namespace, student_config: MSCRFConfig) -> nn.Module:
@@ -627,7 +656,7 @@ def build_teacher(args: argparse.Namespace, student_config: MSCRFConfig) -> nn.M
         **kwargs,
     )
     if args.teacher_weights is not None:
-        load_encoder_weights(teacher, args.teacher_weights)
+        _load_weights(teacher, args.teacher_weights, "--teacher-weights", args)
     return teacher
 
 

@@ -440,14 +440,15 @@ def test_local_encoder_weights_are_loaded(tmp_path) -> None:
         for (k, a), b in zip(model.encoder.state_dict().items(), source.encoder.state_dict().values(), strict=True):
             assert torch.equal(a, b), k
     partial = {k: v for k, v in source.encoder.state_dict().items() if not k.startswith("blocks.3.")}
-    partial["extra.weight"] = torch.zeros(1)
+    partial["extra.weight"] = torch.ones(1)
     torch.save({"state_dict": partial}, tmp_path / "partial.pt")
-    with pytest.warns(UserWarning, match="missing"):
-        report = load_encoder_weights(MSCRF("tiny").encoder, tmp_path / "partial.pt")
+    with pytest.raises(ValueError, match="do not fit the encoder"):  # strict by default (tests/test_weights.py)
+        load_encoder_weights(MSCRF("tiny").encoder, tmp_path / "partial.pt")
+    report = load_encoder_weights(MSCRF("tiny").encoder, tmp_path / "partial.pt", strict=False)
     assert report.missing_keys and all(k.startswith("blocks.3.") for k in report.missing_keys)
     assert report.unexpected_keys == ["extra.weight"]
     torch.save({"foo": torch.zeros(1)}, tmp_path / "unrelated.pt")
-    with pytest.raises(ValueError, match="unrelated.pt: no key matches"):
+    with pytest.raises(ValueError, match="unrelated.pt: no known encoder layout"):
         load_encoder_weights(source.encoder, tmp_path / "unrelated.pt")
     with pytest.raises(FileNotFoundError, match="nope.pt"):
         MSCRF("tiny", weights=tmp_path / "nope.pt")
