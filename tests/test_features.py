@@ -436,7 +436,8 @@ def test_remove_leaves_no_hook():
     model = timm_dinov3(depth=2)
     before = hooks_in(model)
     with FeatureTap(model, [0, 1], norm=True) as tap:
-        assert hooks_in(model) == before + 3  # the patch embedding and two blocks
+        # the patch embedding (start + exit), two blocks, the model (exit: a forward that raises is dropped)
+        assert hooks_in(model) == before + 5
     assert hooks_in(model) == before == 0 and tap.removed
     with torch.no_grad():
         model(torch.randn(1, 3, 16, 32))

@@ -208,6 +208,7 @@ def test_teacher_input_normalization_is_undone_for_the_confidence():
     student(thermal)
     out = hs(normalized.to(torch.float64))
     torch.testing.assert_close(out.confidence, plain_confidence(rgb), rtol=1e-6, atol=1e-6)
+    hs.remove()  # one live wrapper per student
     with pytest.warns(UserWarning, match="max_value=1.0"):
         HierarchicalSupervision(teacher, student, teacher_input_mean=mean, teacher_input_std=std).remove()
 
@@ -351,6 +352,163 @@ def test_capture_memory_does_not_grow_over_200_steps():
         assert sum(ref() is not None for ref in captured[:-2]) == 0
     gc.collect()
     assert len(captured) == 400 and sum(ref() is not None for ref in captured) == 0
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# real loops: pickling, EMA copies, a second wrapper, leaks, a forward that raises (issues 10 and 11 item 10)
+# ---------------------------------------------------------------------------------------------------------------------
+def _live_hooks(model: nn.Module) -> int:
+    from thermo_distill.features import _TapHook
+
+    return sum(
+        isinstance(h, _TapHook)
+        for m in model.modules()
+        for h in (*m._forward_hooks.values(), *m._forward_pre_hooks.values())
+    )
+
+
+class Holder(nn.Module):
+    """A user's model holding the student and the wrapper (as a LightningModule would)."""
+
+    def __init__(self, teacher: nn.Module, student: nn.Module) -> None:
+        super().__init__()
+        self.encoder = student
+        self.hs = HierarchicalSupervision(teacher, student)
+
+
+def test_wrapped_student_and_wrapper_pickle_and_keep_working():
+    import io
+    import pickle
+
+    teacher, student = dinov3(depth=2, seed=0), dinov3(depth=2, seed=1)
+    thermal, rgb = images()
+    holder = Holder(teacher, student)
+    student(thermal)
+    reference = holder.hs(rgb).loss.detach()
+
+    buffer = io.BytesIO()
+    torch.save(student, buffer)  # the hooked student alone: its hooks become inert
+    buffer.seek(0)
+    copy = torch.load(buffer, weights_only=False)
+    assert _live_hooks(copy) == 0
+    copy(thermal)  # writes into nothing; its inert hooks remove themselves
+    assert hooks_in(copy) == 0 and holder.hs.student_tap.pending == 0
+
+    for restored in (pickle.loads(pickle.dumps(holder)), torch.load(_saved(holder), weights_only=False)):
+        assert restored.hs.student is restored.encoder and restored.hs.student is not student
+        assert _live_hooks(restored.encoder) == _live_hooks(student)  # taps re-attached to the copy, nothing else
+        restored.encoder(thermal)
+        torch.testing.assert_close(restored.hs(rgb).loss, reference, rtol=0, atol=0)
+        assert holder.hs.student_tap.pending == 0  # the copy's forwards never reach the original
+        restored.hs.remove()
+        assert hooks_in(restored.encoder) == hooks_in(restored.hs.teacher) == 0
+    with pytest.raises(TypeError, match="FeatureTap cannot be pickled"):
+        pickle.dumps(holder.hs.student_tap)
+    holder.hs.remove()
+
+
+def _saved(module: nn.Module):
+    import io
+
+    buffer = io.BytesIO()
+    torch.save(module, buffer)
+    buffer.seek(0)
+    return buffer
+
+
+@pytest.mark.parametrize("how", ["deepcopy", "timm ModelEmaV3"])
+def test_ema_copy_of_a_wrapped_student_carries_no_capturing_hook(how):
+    import copy
+
+    teacher, student = dinov3(depth=2, seed=0), dinov3(depth=2, seed=1)
+    thermal, rgb = images()
+    hs = HierarchicalSupervision(teacher, student)
+    if how == "deepcopy":
+        ema = copy.deepcopy(student)
+    else:
+        from timm.utils import ModelEmaV3
+
+        ema = ModelEmaV3(student, decay=0.9).module
+    assert _live_hooks(ema) == 0
+    ema.train()
+    ema(thermal)  # a grad-enabled forward of the copy (the bug: "ran block(s) [0, 1] more than once" next)
+    assert hs.student_tap.pending == 0 and hooks_in(ema) == 0
+    student(thermal)
+    with torch.no_grad():
+        ref = hierarchical_loss(
+            timm_maps(student, thermal, [0, 1]), timm_maps(teacher, rgb, [0, 1]), confidence=plain_confidence(rgb)
+        )
+    assert_output_equal(hs(rgb), ref)
+    hs.remove()
+    assert hooks_in(student) == hooks_in(teacher) == hooks_in(ema) == 0
+
+
+def test_second_wrapper_on_a_student_is_refused_and_dropped_ones_leave_no_hook():
+    teacher, student = dinov3(depth=2, seed=0), dinov3(depth=2, seed=1)
+    first = HierarchicalSupervision(teacher, student)
+    with pytest.raises(RuntimeError, match="already has a HierarchicalSupervision attached.*remove"):
+        HierarchicalSupervision(dinov3(depth=2, seed=2), student)
+    first.remove()
+    second = HierarchicalSupervision(teacher, student)  # fine once the first is removed
+    del second
+    gc.collect()
+    for _ in range(5):  # created and dropped without remove(): their hooks go with them
+        HierarchicalSupervision(teacher, student)
+    gc.collect()
+    assert hooks_in(student) == hooks_in(teacher) == 0
+
+
+def test_pending_captures_are_bounded():
+    teacher, student = MiniViT(), MiniViT()
+    hs = HierarchicalSupervision(teacher, student, student_options={"max_pending": 4})
+    thermal = torch.rand(2, 3, 16, 16)
+    with pytest.warns(UserWarning, match="max_pending=4.*hs.clear") as record:
+        for _ in range(20):
+            student(thermal)  # grad-enabled passes without hs(rgb)
+    assert len(record) == 1 and hs.student_tap.pending == 4
+    out = hs(torch.rand(8, 3, 16, 16) * 255)  # the last 4 forwards
+    assert torch.isfinite(out.loss)
+    default = HierarchicalSupervision(MiniViT(), MiniViT())
+    assert default.student_tap.max_pending == 32
+    with pytest.raises(ValueError, match="max_pending"):
+        HierarchicalSupervision(MiniViT(), MiniViT(), student_options={"max_pending": 0})
+
+
+class Boom(nn.Module):
+    """Wraps a module; raises while ``armed`` (an OOM, a NaN check, a bad batch inside the student's forward)."""
+
+    def __init__(self, inner: nn.Module) -> None:
+        super().__init__()
+        self.inner, self.armed = inner, False
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.armed:
+            raise RuntimeError("boom")
+        return self.inner(x)
+
+
+@pytest.mark.parametrize("where", ["block 1", "final norm"])
+def test_a_forward_that_raises_does_not_poison_the_next_step(where):
+    teacher, student = dinov3(depth=2, seed=0), dinov3(depth=2, seed=1)
+    thermal, rgb = images()
+    if where == "block 1":
+        student.blocks[1].mlp = Boom(student.blocks[1].mlp)
+        bomb = student.blocks[1].mlp
+    else:
+        student.norm = Boom(student.norm)
+        bomb = student.norm
+    hs = HierarchicalSupervision(teacher, student)
+    bomb.armed = True
+    with pytest.raises(RuntimeError, match="boom"):
+        student(thermal)
+    assert hs.student_tap.pending == 0  # the failed forward left nothing behind
+    bomb.armed = False
+    student(thermal)
+    with torch.no_grad():
+        ref = hierarchical_loss(
+            timm_maps(student, thermal, [0, 1]), timm_maps(teacher, rgb, [0, 1]), confidence=plain_confidence(rgb)
+        )
+    assert_output_equal(hs(rgb), ref)
 
 
 # ---------------------------------------------------------------------------------------------------------------------

@@ -30,11 +30,23 @@ How it works (and why):
 
 A block output modified in place after it was captured, a block run twice in one forward, or a forward that
 stopped before a requested block raises an error at :meth:`pop` instead of returning wrong maps.
+
+Hooks in real loops (why they are built this way):
+
+- The hooks are instances of a module-level class holding their tap, so a hooked model pickles
+  (``torch.save(model)``, Lightning ``ddp_spawn``): a pickled or deep-copied hook (an EMA copy, timm
+  ``ModelEmaV3``) becomes an inert hook that does nothing and removes itself at its first call, so a copy never
+  writes into the original's tap; a new tap on a model also clears such inert hooks from it.
+- A forward that raises inside the model leaves no capture behind (the hooks run with ``always_call=True`` and
+  drop the forward's record), so the next step is not poisoned.
+- At most ``max_pending`` forwards are kept between two :meth:`pop` calls: beyond that the oldest is dropped with
+  a warning (grad-enabled passes without a loss would otherwise keep every activation graph alive).
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any
@@ -44,7 +56,76 @@ from torch import Tensor, nn
 
 from .functional import _is_compiling, tokens_to_map
 
-__all__ = ["FeatureTap", "unwrap_model"]
+__all__ = ["FeatureTap", "live_taps", "unwrap_model"]
+
+_HOOK_DICTS = ("_forward_hooks", "_forward_pre_hooks")
+_HOOK_ID_SETS = ("_forward_hooks_with_kwargs", "_forward_hooks_always_called", "_forward_pre_hooks_with_kwargs")
+
+
+def _drop_hook_entries(module: nn.Module, test: Any) -> int:
+    """Delete the hooks of ``module`` for which ``test(hook)`` holds (and their ids in torch's side tables)."""
+    count = 0
+    for name in _HOOK_DICTS:
+        hooks = module.__dict__.get(name)
+        if not hooks:
+            continue
+        for key in [k for k, h in hooks.items() if test(h)]:
+            del hooks[key]
+            count += 1
+            for table in _HOOK_ID_SETS:
+                ids = module.__dict__.get(table)
+                if isinstance(ids, dict):
+                    ids.pop(key, None)
+                elif isinstance(ids, set):
+                    ids.discard(key)
+    return count
+
+
+class _InertHook:
+    """What a tap's hook becomes in a pickled or deep-copied model: nothing, then removed at its first call."""
+
+    def __call__(self, module: nn.Module, *rest: Any) -> None:
+        _drop_hook_entries(module, lambda hook: isinstance(hook, _InertHook))
+
+
+class _TapHook:
+    """A :class:`FeatureTap` hook: a module-level callable, so the hooked model stays picklable; pickled or copied
+    it becomes an :class:`_InertHook` (a copy of the model must never write into this tap)."""
+
+    __slots__ = ("tap", "kind", "position")
+
+    def __init__(self, tap: FeatureTap, kind: str, position: int = -1) -> None:
+        self.tap, self.kind, self.position = tap, kind, position
+
+    def __call__(self, module: nn.Module, *rest: Any) -> Any:
+        if self.kind == "input":
+            return self.tap._on_input(module, *rest)
+        if self.kind == "block":
+            return self.tap._on_block(self.position, module, *rest)
+        return self.tap._on_exit(module, *rest)
+
+    def __reduce__(self) -> tuple:
+        return (_InertHook, ())
+
+
+def live_taps(model: nn.Module) -> list[FeatureTap]:
+    """The :class:`FeatureTap` objects whose hooks are on ``model`` or its submodules (not removed), in no order.
+
+    Example:
+        >>> net = nn.Sequential(nn.Linear(2, 2))
+        >>> tap = FeatureTap(net, blocks=net, patch_size=1)
+        >>> live_taps(net) == [tap]
+        True
+        >>> tap.remove(); live_taps(net)
+        []
+    """
+    found: dict[int, FeatureTap] = {}
+    for module in unwrap_model(model).modules():
+        for name in _HOOK_DICTS:
+            for hook in (module.__dict__.get(name) or {}).values():
+                if isinstance(hook, _TapHook) and not hook.tap.removed:
+                    found[id(hook.tap)] = hook.tap
+    return list(found.values())
 
 
 def unwrap_model(model: nn.Module) -> nn.Module:
@@ -228,6 +309,8 @@ class FeatureTap:
         grad_only: capture only forwards run with grad enabled (nothing under ``torch.no_grad()`` or
             ``torch.inference_mode()``).
         enabled: capture at all; ``False`` captures only inside ``with tap.capturing():``.
+        max_pending: most forwards kept between two :meth:`pop` calls; the oldest is dropped (with a warning)
+            beyond it.
 
     Attributes:
         model: the unwrapped model; ``blocks``; ``layers``: the non-negative indices; ``depth``: number of blocks;
@@ -259,7 +342,12 @@ class FeatureTap:
         norm: bool = False,
         grad_only: bool = False,
         enabled: bool = True,
+        max_pending: int = 32,
     ) -> None:
+        if isinstance(max_pending, bool) or not isinstance(max_pending, int) or max_pending < 1:
+            raise ValueError(f"max_pending must be a positive int, got {max_pending!r}")
+        self.max_pending = max_pending
+        self.role: str | None = None  # who owns the tap (HierarchicalSupervision marks its student tap)
         self.model = unwrap_model(model)
         found, self.kind = _find_blocks(self.model, blocks)
         self.blocks: tuple[nn.Module, ...] = tuple(found)
@@ -282,11 +370,19 @@ class FeatureTap:
         self._records: list[dict] = []
         self._current: dict | None = None
         self._orphans = 0
+        self._dropped = 0
         self._handles: list[Any] = []
         self._input_module = _find_input_module(self.model)
-        self._handles.append(self._input_module.register_forward_pre_hook(self._on_input, with_kwargs=True))
-        for position in sorted(set(self.layers)):
-            self._handles.append(self.blocks[position].register_forward_hook(self._block_hook(position)))
+        for module in self.model.modules():  # hooks of a copied/unpickled tap: inert, cleared now
+            _drop_hook_entries(module, lambda hook: isinstance(hook, _InertHook))
+        self._handles.append(self._input_module.register_forward_pre_hook(_TapHook(self, "input"), with_kwargs=True))
+        captured = set(self.layers)
+        for position, block in enumerate(self.blocks):
+            # always_call: the hook also runs when the block raises (output None): that forward's record is dropped.
+            kind = "block" if position in captured else "exit"
+            self._handles.append(block.register_forward_hook(_TapHook(self, kind, position), always_call=True))
+        for module in dict.fromkeys((self._input_module, self.model)):
+            self._handles.append(module.register_forward_hook(_TapHook(self, "exit"), always_call=True))
 
     # ---------------------------------------------------------------------------------------------------------------
     def _normalize_layers(self, layers: Sequence[int] | None) -> tuple[int, ...]:
@@ -325,24 +421,45 @@ class FeatureTap:
             current["sizes"].extend(sizes)
             return
         current = {"sizes": list(sizes), "outputs": {}, "versions": {}, "repeated": []}
+        if len(self._records) >= self.max_pending:
+            self._records.pop(0)
+            self._dropped += 1
+            if self._dropped == 1:
+                warnings.warn(
+                    f"FeatureTap on {type(self.model).__name__}: more than max_pending={self.max_pending} forwards "
+                    "captured without pop(); dropping the oldest. Call hs(rgb) after every training forward, run "
+                    "other passes under torch.no_grad(), or call hs.clear() / tap.clear()",
+                    stacklevel=4,
+                )
         self._records.append(current)
         self._current = current
 
-    def _block_hook(self, position: int):
-        def hook(module: nn.Module, args: tuple, output: Any) -> None:
-            current = self._current
-            if current is None or not self._active():
-                if current is None and self._active():
-                    self._orphans += 1  # explained by pop() if nothing else was captured
-                return
-            if position in current["outputs"]:
-                current["repeated"].append(position)
-                return
-            current["outputs"][position] = output
-            if not _is_compiling():
-                current["versions"][position] = [t._version for t in _tensors_of(output)]
+    def _abort(self) -> None:
+        """The forward being captured raised: forget its record, so the next step starts clean."""
+        current = self._current
+        if current is not None:
+            self._records = [r for r in self._records if r is not current]
+            self._current = None
 
-        return hook
+    def _on_exit(self, module: nn.Module, args: tuple, output: Any) -> None:
+        if output is None and not _is_compiling():  # torch calls always_call hooks with None when forward raised
+            self._abort()
+
+    def _on_block(self, position: int, module: nn.Module, args: tuple, output: Any) -> None:
+        if output is None and not _is_compiling():
+            self._abort()
+            return
+        current = self._current
+        if current is None or not self._active():
+            if current is None and self._active():
+                self._orphans += 1  # explained by pop() if nothing else was captured
+            return
+        if position in current["outputs"]:
+            current["repeated"].append(position)
+            return
+        current["outputs"][position] = output
+        if not _is_compiling():
+            current["versions"][position] = [t._version for t in _tensors_of(output)]
 
     # ---------------------------------------------------------------------------------------------------------------
     @property
@@ -355,6 +472,7 @@ class FeatureTap:
         self._records = []
         self._current = None
         self._orphans = 0
+        self._dropped = 0
 
     @contextmanager
     def capturing(self) -> Iterator[FeatureTap]:
@@ -515,6 +633,12 @@ class FeatureTap:
 
     def __enter__(self) -> FeatureTap:
         return self
+
+    def __getstate__(self) -> None:
+        raise TypeError(
+            "a FeatureTap cannot be pickled or copied (its hooks belong to one model); pickle the model (its hooks "
+            "become inert) or HierarchicalSupervision (which re-attaches its taps), or make a new FeatureTap"
+        )
 
     def __exit__(self, *exc: object) -> None:
         self.remove()

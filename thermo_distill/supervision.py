@@ -18,12 +18,18 @@ Design (and why):
 - Student hooks capture only forwards with grad enabled, never during the backward pass (activation-checkpoint
   recomputation), and teacher hooks only inside ``hs(...)``, so validation passes, visualizations and extra teacher
   runs never disturb the next loss. Captures are released by every ``hs(...)`` call, successful or not.
+- One live wrapper per student: a second one on the same student is refused while the first is attached (both
+  would capture every forward). A wrapper that is garbage-collected without :meth:`remove` takes its hooks off.
+- Pickling and copying (``torch.save``, ``pickle``, ``copy.deepcopy``, Lightning ``ddp_spawn``) drop the taps and
+  re-attach new ones to the copied student and teacher; a copy of the *student alone* (an EMA) carries only inert
+  hooks (see :mod:`thermo_distill.features`), never ones writing into this wrapper.
 """
 
 from __future__ import annotations
 
 import math
 import warnings
+import weakref
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -31,13 +37,19 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .features import FeatureTap, _find_blocks, unwrap_model
+from .features import FeatureTap, _find_blocks, live_taps, unwrap_model
 from .functional import SupervisionOutput, _check_loss_options, hierarchical_loss
 from .verification import LuminanceConfidence
 
 __all__ = ["HierarchicalSupervision", "SupervisionOutput", "spaced_layers"]
 
-_TAP_OPTIONS = ("blocks", "prefix_tokens", "patch_size")
+_TAP_OPTIONS = ("blocks", "prefix_tokens", "patch_size", "max_pending")
+_STUDENT_ROLE = "HierarchicalSupervision student"
+
+
+def _release(*taps: FeatureTap) -> None:
+    for tap in taps:
+        tap.remove()
 
 
 def spaced_layers(student_layers: Sequence[int], student_depth: int, teacher_depth: int) -> list[int]:
@@ -117,8 +129,8 @@ class HierarchicalSupervision(nn.Module):
         contrast_norm: ``contrast_norm`` of :class:`~thermo_distill.verification.LuminanceConfidence`.
         student_width, teacher_width: channel counts (an int, or one per layer) when they cannot be read from the
             models (``embed_dim``, ``num_features``, ``config.hidden_size``).
-        student_options, teacher_options: ``blocks``/``prefix_tokens``/``patch_size`` overrides for the
-            :class:`~thermo_distill.features.FeatureTap` of each model.
+        student_options, teacher_options: ``blocks``/``prefix_tokens``/``patch_size``/``max_pending`` options of
+            the :class:`~thermo_distill.features.FeatureTap` of each model.
 
     Shape:
         - rgb: :math:`(B, 3, H_{rgb}, W_{rgb})` as the teacher takes it, ``B`` = the student forwards' total batch.
@@ -181,6 +193,13 @@ class HierarchicalSupervision(nn.Module):
                 "teacher and student share parameters; the teacher is frozen, so give the student its own copy "
                 "(e.g. copy.deepcopy(teacher))"
             )
+        for tap in live_taps(student_module):
+            if getattr(tap, "role", None) == _STUDENT_ROLE:
+                raise RuntimeError(
+                    f"{type(student_module).__name__} already has a HierarchicalSupervision attached (its hooks "
+                    "would capture every forward for both wrappers); call remove() on the first wrapper (or use it "
+                    "as a context manager) before creating another on the same student"
+                )
         taps = {}
         for name, options in (("student", student_options), ("teacher", teacher_options)):
             options = dict(options or {})
@@ -227,8 +246,18 @@ class HierarchicalSupervision(nn.Module):
         except BaseException:
             student_tap.remove()
             raise
+        student_tap.role = _STUDENT_ROLE
         object.__setattr__(self, "_student_tap", student_tap)
         object.__setattr__(self, "_teacher_tap", teacher_tap)
+        object.__setattr__(
+            self,
+            "_tap_kwargs",
+            (
+                dict(layers=layers, norm=token_norm, grad_only=True, **taps["student"]),
+                dict(layers=list(teacher_layers), norm=token_norm, enabled=False, **taps["teacher"]),
+            ),
+        )
+        weakref.finalize(self, _release, student_tap, teacher_tap).atexit = False
 
         try:
             self.projectors = self._build_projectors(projector, student_width, teacher_width)
@@ -426,6 +455,27 @@ class HierarchicalSupervision(nn.Module):
 
     def __enter__(self) -> HierarchicalSupervision:
         return self
+
+    # Pickling / deepcopy: the taps (hooks + captures) are dropped and made anew on the restored student/teacher.
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        removed = self._student_tap.removed
+        state["_student_tap"] = state["_teacher_tap"] = None
+        state["_attached"] = not removed
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        attached = state.pop("_attached", True)
+        super().__setstate__(state)
+        student_kwargs, teacher_kwargs = self._tap_kwargs
+        student_tap = FeatureTap(self._student, **student_kwargs)
+        teacher_tap = FeatureTap(self._teacher, **teacher_kwargs)
+        student_tap.role = _STUDENT_ROLE
+        self.__dict__["_student_tap"], self.__dict__["_teacher_tap"] = student_tap, teacher_tap
+        if not attached:
+            self.remove()
+        else:
+            weakref.finalize(self, _release, student_tap, teacher_tap).atexit = False
 
     def __exit__(self, *exc: object) -> None:
         self.remove()
