@@ -483,3 +483,83 @@ def test_errors():
         model.patch_embed(torch.randn(1, 3, 16, 16))  # a forward that never reaches the blocks
     with pytest.raises(RuntimeError, match=r"did not capture block\(s\) \[1\]"):
         tap.pop()
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# hierarchical encoders: timm Swin stages (NHWC), and NCHW / NHWC blocks given explicitly
+# ---------------------------------------------------------------------------------------------------------------------
+def timm_swin(img=(64, 128)) -> nn.Module:
+    torch.manual_seed(0)
+    return timm.create_model(
+        "swin_tiny_patch4_window7_224",
+        pretrained=False,
+        num_classes=0,
+        embed_dim=16,
+        depths=(1, 1, 1, 1),
+        num_heads=(1, 1, 1, 1),
+        window_size=4,
+        img_size=img,
+    ).eval()  # eval: no stochastic depth, so two forwards agree
+
+
+def test_swin_stages_equal_its_own_intermediates():
+    model = timm_swin()
+    x = torch.randn(2, 3, 64, 128)
+    with FeatureTap(model) as tap:
+        assert tap.kind == "hierarchical" and tap.depth == 4 and tap.widths == (16, 32, 64, 128)
+        assert tap.width is None and tap.layout == "NHWC"
+        with torch.no_grad():
+            model(x)
+            maps = tap.pop()
+            own = model.forward_intermediates(x, indices=[0, 1, 2, 3], norm=False, intermediates_only=True)
+    # stage 0 is 16 x 32 x 16 (H, W, C): C equals H, so the layout must come from the model, not the shape
+    assert [tuple(m.shape) for m in maps] == [(2, 16, 16, 32), (2, 32, 8, 16), (2, 64, 4, 8), (2, 128, 2, 4)]
+    for got, ref in zip(maps, own, strict=True):
+        assert torch.equal(got, ref)
+
+
+class NHWCConv(nn.Module):
+    """A conv stage that takes and returns channels-last maps (B, H, W, C)."""
+
+    def __init__(self, conv: nn.Conv2d) -> None:
+        super().__init__()
+        self.conv = conv
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.conv(x.permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
+
+
+class ConvStages(nn.Module):
+    """A CNN-like encoder whose stages return NCHW maps, or NHWC ones."""
+
+    def __init__(self, nhwc: bool) -> None:
+        super().__init__()
+        self.patch_embed = nn.Conv2d(3, 8, 4, stride=4)
+        self.patch_embed.patch_size = (4, 4)
+        convs = [nn.Conv2d(8, 8, 3, padding=1), nn.Conv2d(8, 12, 3, stride=2, padding=1)]
+        self.stages = nn.ModuleList([NHWCConv(c) for c in convs] if nhwc else convs)
+        self.nhwc = nhwc
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.patch_embed(x)
+        x = x.permute(0, 2, 3, 1) if self.nhwc else x
+        for stage in self.stages:
+            x = stage(x)
+        return x
+
+
+@pytest.mark.parametrize("nhwc", [False, True])
+def test_explicit_4d_blocks_in_either_layout(nhwc):
+    model = ConvStages(nhwc)
+    seen = []
+    for stage in model.stages:
+        stage.register_forward_hook(lambda m, a, out: seen.append(out))
+    with FeatureTap(model, blocks="stages", layout="NHWC" if nhwc else "NCHW") as tap:
+        model(torch.randn(2, 3, 32, 64))
+        maps = tap.pop()
+    assert [tuple(m.shape) for m in maps] == [(2, 8, 8, 16), (2, 12, 4, 8)]
+    # the block's own output, permuted from NHWC by the test itself
+    for got, out in zip(maps, seen, strict=True):
+        assert torch.equal(got, out.permute(0, 3, 1, 2) if nhwc else out)
+    with pytest.raises(ValueError, match="layout must be"):
+        FeatureTap(model, blocks="stages", layout="CHW")

@@ -511,6 +511,39 @@ def test_a_forward_that_raises_does_not_poison_the_next_step(where):
     assert_output_equal(hs(rgb), ref)
 
 
+def test_swin_student_with_a_dinov3_teacher():
+    """A hierarchical student (timm Swin, 4 stages of widths 16..128 and grids 16x32..2x4) and a DINOv3 teacher
+    (4x8 grid): projectors per width, teacher maps resized to each stage's grid, loss = the equations on those."""
+    torch.manual_seed(0)
+    student = timm.create_model(
+        "swin_tiny_patch4_window7_224", pretrained=False, num_classes=0, embed_dim=16, depths=(1, 1, 1, 1),
+        num_heads=(1, 1, 1, 1), window_size=4, img_size=(64, 128), drop_path_rate=0.0,
+    ).double()  # fmt: skip
+    teacher = dinov3(depth=4, dim=32, seed=3)
+    thermal, rgb = images(size=(64, 128))
+    hs = HierarchicalSupervision(teacher, student)
+    assert hs.student_tap.widths == (16, 32, 64, 128) and hs.teacher_layers == (0, 1, 2, 3)
+    assert [type(p).__name__ for p in hs.projectors] == ["Conv2d", "Identity", "Conv2d", "Conv2d"]
+    student(thermal)
+    out = hs(rgb)
+    with torch.no_grad():
+        own = student.forward_intermediates(thermal, indices=[0, 1, 2, 3], norm=False, intermediates_only=True)
+        t_maps = timm_maps(teacher, rgb, [0, 1, 2, 3])
+        pairs_s = [proj(m) for proj, m in zip(hs.projectors, own, strict=True)]
+        pairs_t = []
+        for s_map, t_map in zip(pairs_s, t_maps, strict=True):
+            shrink = t_map.shape[-2] > s_map.shape[-2]
+            pairs_t.append(
+                F.interpolate(t_map, size=s_map.shape[-2:], mode="bilinear", align_corners=False, antialias=shrink)
+            )
+        ref = hierarchical_loss(pairs_s, pairs_t, confidence=plain_confidence(rgb))
+    assert [tuple(t.shape[-2:]) for t in pairs_t] == [(16, 32), (8, 16), (4, 8), (2, 4)]
+    assert_output_equal(out, ref)
+    out.loss.backward()
+    assert all(p.grad is not None for p in hs.projectors.parameters())
+    hs.remove()
+
+
 # ---------------------------------------------------------------------------------------------------------------------
 # AMP, checkpointing, compile
 # ---------------------------------------------------------------------------------------------------------------------

@@ -25,8 +25,10 @@ How it works (and why):
   is stored twice; with ``grad_only=True`` forwards run without grad (validation under ``torch.no_grad()``) are
   not captured; with ``enabled=False`` nothing is captured outside :meth:`capturing`.
 - Block outputs that are tuples (older transformers layers) give their first element; lists (dinov3's multi-crop
-  path, one tensor per crop) give one map per crop, concatenated along the batch; 4-D outputs (CNN stages) pass
-  through as they are (assumed ``(B, C, H, W)``).
+  path, one tensor per crop) give one map per crop, concatenated along the batch; 4-D outputs (hierarchical
+  encoders such as timm Swin, whose stages are found as ``layers`` with their widths from ``feature_info``, and CNN
+  stages) are maps with their own grid each: ``(B, H, W, C)`` ones (the model's ``output_fmt``, or the shape
+  against the stage width) are permuted to ``(B, C, H, W)``.
 
 A block output modified in place after it was captured, a block run twice in one forward, or a forward that
 stopped before a requested block raises an error at :meth:`pop` instead of returning wrong maps.
@@ -207,6 +209,9 @@ def _find_blocks(model: nn.Module, blocks: Any) -> tuple[list[nn.Module], str]:
             else ("timm" if hasattr(model, "num_prefix_tokens") else "blocks")
         )
         return list(container), kind
+    stages = getattr(model, "layers", None)  # timm hierarchical models (Swin, ...): one map per stage
+    if isinstance(stages, (nn.ModuleList, nn.Sequential)) and len(stages) > 0 and hasattr(model, "feature_info"):
+        return list(stages), "hierarchical"
     raise ValueError(
         f"cannot find the blocks of {type(model).__name__}: expected a timm/dinov3 ViT (a `blocks` ModuleList) or a "
         "Hugging Face model (a ModuleList of config.num_hidden_layers layers); pass blocks= (a ModuleList, a list "
@@ -248,6 +253,25 @@ def _find_width(model: nn.Module) -> int | None:
         if isinstance(value, int) and not isinstance(value, bool):
             return value
     return None
+
+
+def _find_block_widths(model: nn.Module, blocks: Sequence[nn.Module]) -> list[int | None]:
+    """Channels of each block's output from timm's ``feature_info`` (hierarchical models: one width per stage)."""
+    widths: list[int | None] = [None] * len(blocks)
+    info = getattr(model, "feature_info", None)
+    if not isinstance(info, (list, tuple)):
+        return widths
+    index = {id(b): i for i, b in enumerate(blocks)}
+    for entry in info:
+        if not isinstance(entry, dict) or not isinstance(entry.get("num_chs"), int):
+            continue
+        try:
+            module = model.get_submodule(str(entry.get("module", "")))
+        except AttributeError:
+            continue
+        if id(module) in index:
+            widths[index[id(module)]] = entry["num_chs"]
+    return widths
 
 
 def _find_norm(model: nn.Module) -> nn.Module | None:
@@ -311,11 +335,15 @@ class FeatureTap:
         enabled: capture at all; ``False`` captures only inside ``with tap.capturing():``.
         max_pending: most forwards kept between two :meth:`pop` calls; the oldest is dropped (with a warning)
             beyond it.
+        layout: ``"NCHW"`` or ``"NHWC"``: the layout of 4-D block outputs (hierarchical encoders, CNN stages);
+            default: the model's ``output_fmt`` (timm Swin: NHWC), else read from each output's shape and the
+            block's width (``feature_info``), else NCHW.
 
     Attributes:
         model: the unwrapped model; ``blocks``; ``layers``: the non-negative indices; ``depth``: number of blocks;
         ``prefix_tokens``; ``patch_size``; ``width``: channel count read from the model (``embed_dim``,
-        ``num_features`` or ``config.hidden_size``), or None; ``kind``: which detection rule applied.
+        ``num_features`` or ``config.hidden_size``), or None; ``widths``: one per captured layer (different per
+        stage for hierarchical encoders); ``kind``: which detection rule applied (``hierarchical`` for stages).
 
     Shape:
         - :meth:`pop` returns ``len(layers)`` tensors :math:`(B, C, H, W)`, :math:`B` summed over the forwards
@@ -343,7 +371,10 @@ class FeatureTap:
         grad_only: bool = False,
         enabled: bool = True,
         max_pending: int = 32,
+        layout: str | None = None,
     ) -> None:
+        if layout not in (None, "NCHW", "NHWC"):
+            raise ValueError(f"layout must be 'NCHW', 'NHWC' or None (detect), got {layout!r}")
         if isinstance(max_pending, bool) or not isinstance(max_pending, int) or max_pending < 1:
             raise ValueError(f"max_pending must be a positive int, got {max_pending!r}")
         self.max_pending = max_pending
@@ -359,7 +390,17 @@ class FeatureTap:
             raise ValueError(f"prefix_tokens must be a non-negative int or None, got {prefix_tokens!r}")
         self.prefix_tokens = prefix_tokens if prefix_tokens is not None else _find_prefix_tokens(self.model)
         self.patch_size = _pair(patch_size, "patch_size") if patch_size is not None else _find_patch_size(self.model)
-        self.width = _find_width(self.model)
+        block_widths = _find_block_widths(self.model, self.blocks)
+        self._block_widths = block_widths
+        self.width = _find_width(self.model) if self.kind != "hierarchical" else None
+        if self.kind == "hierarchical" and len({block_widths[i] for i in self.layers}) == 1:
+            self.width = block_widths[self.layers[0]]
+        # Per captured layer (hierarchical encoders: one width per stage); None where unknown.
+        self.widths: tuple[int | None, ...] = tuple(
+            block_widths[i] if block_widths[i] is not None else self.width for i in self.layers
+        )
+        model_format = getattr(self.model, "output_fmt", None)
+        self.layout = layout or (str(model_format) if model_format in ("NCHW", "NHWC") else None)
         self.norm = bool(norm)
         self._norm_module = _find_norm(self.model) if self.norm else None
         if self.norm and self._norm_module is None:
@@ -580,7 +621,7 @@ class FeatureTap:
         if tokens.ndim == 4:
             if self.norm:
                 raise ValueError(f"norm=True applies to tokens, but block {position} returned a 4-D map")
-            return tokens
+            return self._nchw(position, tokens)
         if tokens.ndim != 3:
             raise ValueError(
                 f"block {position} returned a {tokens.ndim}-D tensor {tuple(tokens.shape)}; expected tokens "
@@ -601,6 +642,23 @@ class FeatureTap:
             tokens = self._norm_module(tokens[:, prefix:])
             prefix = 0
         return tokens_to_map(tokens, grid, prefix_tokens=prefix)
+
+    def _nchw(self, position: int, output: Tensor) -> Tensor:
+        """A 4-D block output as (B, C, H, W): NHWC stages (timm Swin) are permuted (a view, no copy)."""
+        width, layout = self._block_widths[position], self.layout
+        if layout is None and width is not None:
+            if output.shape[1] == width:
+                layout = "NCHW"
+            elif output.shape[-1] == width:
+                layout = "NHWC"
+        layout = layout or "NCHW"
+        channels = output.shape[1] if layout == "NCHW" else output.shape[-1]
+        if width is not None and channels != width:
+            raise ValueError(
+                f"block {position} returned {tuple(output.shape)}, read as {layout}: {channels} channels, but its "
+                f"width is {width} (feature_info); pass layout='NCHW' or 'NHWC'"
+            )
+        return output.permute(0, 3, 1, 2) if layout == "NHWC" else output
 
     def _grid(self, position: int, count: int, size: tuple[int, int]) -> tuple[tuple[int, int], int]:
         (height, width), (ph, pw) = size, self.patch_size

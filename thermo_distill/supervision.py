@@ -43,7 +43,7 @@ from .verification import LuminanceConfidence
 
 __all__ = ["HierarchicalSupervision", "SupervisionOutput", "spaced_layers"]
 
-_TAP_OPTIONS = ("blocks", "prefix_tokens", "patch_size", "max_pending")
+_TAP_OPTIONS = ("blocks", "prefix_tokens", "patch_size", "max_pending", "layout")
 _STUDENT_ROLE = "HierarchicalSupervision student"
 
 
@@ -72,9 +72,9 @@ def spaced_layers(student_layers: Sequence[int], student_depth: int, teacher_dep
     return out
 
 
-def _widths(value: int | Sequence[int] | None, found: int | None, count: int, name: str) -> list[int] | None:
+def _widths(value: int | Sequence[int] | None, found: Sequence[int | None], count: int, name: str) -> list[int] | None:
     if value is None:
-        return None if found is None else [found] * count
+        return None if any(w is None for w in found) else [int(w) for w in found]  # type: ignore[arg-type]
     if isinstance(value, int) and not isinstance(value, bool):
         value = [value] * count
     if len(value) != count or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value):
@@ -129,8 +129,8 @@ class HierarchicalSupervision(nn.Module):
         contrast_norm: ``contrast_norm`` of :class:`~thermo_distill.verification.LuminanceConfidence`.
         student_width, teacher_width: channel counts (an int, or one per layer) when they cannot be read from the
             models (``embed_dim``, ``num_features``, ``config.hidden_size``).
-        student_options, teacher_options: ``blocks``/``prefix_tokens``/``patch_size``/``max_pending`` options of
-            the :class:`~thermo_distill.features.FeatureTap` of each model.
+        student_options, teacher_options: ``blocks``/``prefix_tokens``/``patch_size``/``max_pending``/``layout``
+            options of the :class:`~thermo_distill.features.FeatureTap` of each model.
 
     Shape:
         - rgb: :math:`(B, 3, H_{rgb}, W_{rgb})` as the teacher takes it, ``B`` = the student forwards' total batch.
@@ -297,8 +297,8 @@ class HierarchicalSupervision(nn.Module):
             return nn.ModuleList(modules)
         if projector not in ("auto", None):
             raise ValueError(f"projector must be 'auto', None or a sequence of modules, got {projector!r}")
-        s_widths = _widths(student_width, self._student_tap.width, count, "student_width")
-        t_widths = _widths(teacher_width, self._teacher_tap.width, count, "teacher_width")
+        s_widths = _widths(student_width, self._student_tap.widths, count, "student_width")
+        t_widths = _widths(teacher_width, self._teacher_tap.widths, count, "teacher_width")
         if s_widths is None or t_widths is None:
             if projector is None:
                 return None  # the channel counts are checked at every call
