@@ -142,7 +142,10 @@ def _load_safetensors(path: Path) -> dict[str, Tensor]:
         from safetensors.torch import load_file
     except ImportError as err:  # pragma: no cover - safetensors comes with timm
         raise ImportError(f"reading {path} needs safetensors: pip install safetensors") from err
-    return load_file(str(path), device="cpu")
+    try:
+        return load_file(str(path), device="cpu")
+    except Exception as err:  # noqa: BLE001 - safetensors raises its own error types on a damaged/other file
+        raise WeightsError(f"{path} is not a readable safetensors file ({type(err).__name__}: {err})") from None
 
 
 def _load_pickle(path: Path) -> Any:

@@ -92,7 +92,7 @@ PARITY = [
 
 
 @pytest.mark.parametrize(("name", "arch", "kw", "img", "sizes"), PARITY, ids=[p[0] for p in PARITY])
-@pytest.mark.parametrize("container", ["directory", "safetensors", "pytorch_model.bin"])
+@pytest.mark.parametrize("container", ["directory", "safetensors", "pytorch_model.bin", "state_dict"])
 def test_hf_parity(hf_dirs, name, arch, kw, img, sizes, container, tmp_path, capsys):
     root, models = hf_dirs
     path = root / name
@@ -103,6 +103,9 @@ def test_hf_parity(hf_dirs, name, arch, kw, img, sizes, container, tmp_path, cap
         folder.mkdir()
         torch.save(load_file(str(root / name / "model.safetensors")), folder / "pytorch_model.bin")
         path = folder
+    elif container == "state_dict":  # torch.save(model.state_dict()): the in-memory names of this transformers
+        path = tmp_path / "hf_state.pt"
+        torch.save(models[name].state_dict(), path)
     encoder = _timm(arch, img, **kw)
     report = load_encoder_weights(encoder, path, verbose=True)
     line = capsys.readouterr().out
@@ -272,6 +275,10 @@ def test_lightning_ckpt_with_namespace_names_file_and_fix(meta_source, tmp_path)
 
 def test_bad_files(tmp_path):
     encoder = _timm("vit_small_patch16_dinov3", (32, 32), embed_dim=32, mlp_ratio=2)
+    (tmp_path / "model.safetensors").write_text("not really\n")
+    with pytest.raises(WeightsError, match="not a readable safetensors file"):
+        load_encoder_weights(encoder, tmp_path / "model.safetensors")
+    (tmp_path / "model.safetensors").unlink()
     (tmp_path / "notes.txt").write_text("these are not weights\n")
     with pytest.raises(WeightsError, match="is text"):
         load_encoder_weights(encoder, tmp_path / "notes.txt")
