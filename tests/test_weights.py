@@ -386,3 +386,26 @@ def test_cli_accepts_a_directory(tmp_path, one_thread):
                 train_ms2.build_parser().parse_args(["--synthetic", "--preset", "tiny", "--weights", str(folder)])
             )
         )
+
+
+@pytest.mark.parametrize("arch", ["vit_small_patch14_dinov2", "vit_small_patch14_reg4_dinov2"])
+def test_meta_dinov2_layout(arch, tmp_path, capsys, one_thread):
+    """Meta's DINOv2 .pth: ``register_tokens``, ``mask_token``, and a position table that includes the class
+    position (timm's reg4 models add it to the class token instead)."""
+    source = _timm(arch, (56, 56), embed_dim=32, mlp_ratio=2)
+    _randomize(source, 7)
+    state = {"mask_token": torch.randn(1, 32)}
+    for key, value in source.state_dict().items():
+        state[key.replace("reg_token", "register_tokens")] = value
+    if source.no_embed_class:
+        class_pos = torch.randn(1, 1, 32)
+        state["cls_token"] = source.cls_token.detach() - class_pos
+        state["pos_embed"] = torch.cat([class_pos, source.pos_embed.detach()], dim=1)
+    torch.save(state, tmp_path / "dinov2_vits14_pretrain.pth")
+    encoder = _timm(arch, (56, 56), embed_dim=32, mlp_ratio=2)
+    report = load_encoder_weights(encoder, tmp_path / "dinov2_vits14_pretrain.pth")
+    assert report.format == "meta-dinov2" and report.loaded == report.expected
+    diff = _max_diff(source, encoder, (56, 56))
+    with capsys.disabled():
+        print(f"\nmeta-dinov2 -> {arch}: max |diff| {diff:.3g}")
+    assert diff < TOL
