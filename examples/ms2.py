@@ -17,7 +17,14 @@ min-max to [0, 1] -> ``(x - 0.45) / 0.225`` -> the channel repeated to 3. The le
 ``img_size``, is normalized with ImageNet mean/std for the DINOv3 teacher; the luminance confidence of the paper
 (Eq. 8-11) is computed from the same resized image before normalization.
 
-Only numpy, torch and Pillow are needed.
+The reader is written for speed (a GPU step wants 100-300 items/s): PNGs decoded by OpenCV, float32 arithmetic, the
+zoom/crop of the augmentation folded into the one resize of each image (thermal bilinear, RGB antialiased bilinear
+from uint8, depth nearest), percentiles by ``np.partition``, fused normalization. With ``preprocess="device"`` the
+workers only decode and resample, and ``preprocess_batch`` does the percentile clip, the normalization and the
+confidence batched on the training device. ``benchmarks/bench_reader.py`` measures it against the previous float64
+pipeline (kept there as the reference); ``docs/ms2.md`` gives the differences.
+
+Needs numpy, torch and OpenCV (``opencv-python-headless``, in the ``examples`` extra).
 
 Example:
     >>> import tempfile
@@ -35,12 +42,12 @@ import os
 import pickle
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
-from PIL import Image
 from torch import Tensor
 from torch.utils.data import Dataset
 
@@ -57,18 +64,23 @@ __all__ = [
     "THERMAL_MEAN",
     "THERMAL_STD",
     "MS2Dataset",
+    "PREPROCESS_CHOICES",
     "adjust_thermal",
     "calib_baseline_fx",
     "canonical_split",
     "list_frames",
     "normalize_rgb",
     "normalize_thermal",
+    "normalize_thermal_batch",
+    "preprocess_batch",
     "read_calib",
     "read_png",
+    "read_png_size",
     "read_split_file",
     "resize_bilinear",
     "resize_nearest",
     "split_file_path",
+    "worker_init",
 ]
 
 SPLITS = ("train", "val", "test_day", "test_night", "test_rainy")
@@ -86,6 +98,10 @@ DEPTH_SCALE = 256.0  # depth PNGs store metres * 256
 ZOOM_RANGE = (1.0, 1.15)
 BRIGHTNESS_RANGE = 320.0  # raw counts, +-
 CONTRAST_RANGE = (0.5, 1.5)
+
+# "worker": items are network-ready; "device": items hold resampled raw images for preprocess_batch.
+PREPROCESS_CHOICES = ("worker", "device")
+_LUMA_BGR = np.array([[0.0722, 0.7152, 0.2126]], dtype=np.float32) / 255.0  # Eq. 8's weights, OpenCV channel order
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_COLOR_TYPES = {0: "greyscale", 2: "RGB", 3: "palette", 4: "greyscale+alpha", 6: "RGBA"}
@@ -124,17 +140,36 @@ def read_split_file(path: str | os.PathLike[str]) -> list[str]:
     """Sequence names of a split file: each line stripped, blank lines skipped.
 
     Unlike the official reader (which cuts the last character of every line) this works with and without a final
-    newline and with Windows line ends.
+    newline and with Windows line ends. A UTF-8 byte order mark (as Windows editors write) is stripped.
 
     Raises:
         FileNotFoundError: the file does not exist (the message names it).
-        ValueError: the file lists no sequence.
+        ValueError: the file is not UTF-8 text, lists no sequence, or lists a sequence twice (which would count its
+            frames twice; the message names the file, the sequence and both line numbers).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"MS^2 split file not found: {path}")
-    names = [line.strip() for line in path.read_text(encoding="utf-8").splitlines()]
-    names = [name for name in names if name]
+    try:
+        text = path.read_bytes().decode("utf-8-sig")
+    except UnicodeDecodeError as error:
+        raise ValueError(
+            f"MS^2 split file {path} is not UTF-8 text (byte {error.start} is {error.object[error.start]:#04x}): "
+            "it must list one sequence name a line"
+        ) from None
+    names: list[str] = []
+    first_line: dict[str, int] = {}
+    for number, line in enumerate(text.splitlines(), start=1):
+        name = line.strip()
+        if not name:
+            continue
+        if name in first_line:
+            raise ValueError(
+                f"MS^2 split file {path} lists sequence {name!r} twice (lines {first_line[name]} and {number}): "
+                "its frames would be counted twice; remove the duplicate"
+            )
+        first_line[name] = number
+        names.append(name)
     if not names:
         raise ValueError(f"MS^2 split file {path} lists no sequence")
     return names
@@ -151,14 +186,24 @@ def list_frames(root: str | os.PathLike[str], seq: str) -> list[str]:
 
     Raises:
         FileNotFoundError: the sequence folder or its ``thr/img_left`` folder is missing (the message names it).
-        ValueError: the folder holds no PNG.
+        ValueError: the folder holds no PNG, or a PNG whose extension is not the lower-case ``.png`` of MS^2 (such as
+            ``000123.PNG``, which the other folders' ``.png`` paths would not find) or without a name (``.png``).
     """
     seq_dir = _require_dir(Path(root) / "sync_data" / seq, "sequence folder")
     folder = _require_dir(seq_dir / "thr" / "img_left", "thermal left folder")
-    frames = sorted(name[: -len(".png")] for name in os.listdir(folder) if name.endswith(".png"))
+    frames = []
+    for name in os.listdir(folder):
+        stem, ext = os.path.splitext(name)
+        if name.lower() == ".png" or (ext.lower() == ".png" and ext != ".png"):
+            raise ValueError(
+                f"MS^2 frame file {folder / name} is not named NNNNNN.png (a frame name, then the lower-case "
+                "extension .png): rename it"
+            )
+        if ext == ".png":
+            frames.append(stem)
     if not frames:
         raise ValueError(f"MS^2 thermal left folder {folder} holds no .png frame")
-    return frames
+    return sorted(frames)
 
 
 def read_calib(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
@@ -198,8 +243,17 @@ def calib_baseline_fx(calib: Mapping[str, Any], *, source: str | os.PathLike[str
     for key in ("K_thrL", "T_thrR"):
         if key not in calib:
             raise ValueError(f"MS^2 calibration {source} has no {key!r} (keys: {sorted(calib)})")
-    K = np.asarray(calib["K_thrL"], dtype=np.float64)
-    T = np.asarray(calib["T_thrR"], dtype=np.float64).reshape(-1)
+    values = {}
+    for key in ("K_thrL", "T_thrR"):
+        value = np.asarray(calib[key])
+        if value.dtype.kind not in "iuf":  # bool, complex, strings and objects are not a calibration
+            raise ValueError(
+                f"MS^2 calibration {source}: {key} must hold real numbers, got an array of dtype {value.dtype}"
+            )
+        if not np.isfinite(value).all():
+            raise ValueError(f"MS^2 calibration {source}: {key} holds non-finite values: {value.tolist()}")
+        values[key] = value.astype(np.float64)
+    K, T = values["K_thrL"], values["T_thrR"].reshape(-1)
     if K.shape != (3, 3) or T.size != 3:
         raise ValueError(
             f"MS^2 calibration {source}: expected K_thrL of shape (3, 3) and T_thrR of 3 values, "
@@ -212,13 +266,53 @@ def calib_baseline_fx(calib: Mapping[str, Any], *, source: str | os.PathLike[str
     return baseline, fx
 
 
-def _png_header(path: Path) -> tuple[int, int]:
-    """(bit depth, colour type) from the IHDR chunk, which Pillow hides (it reads 16-bit RGB as 8-bit)."""
-    with open(path, "rb") as file:
-        head = file.read(33)
-    if len(head) < 33 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+def _principal_point(calib: Mapping[str, Any]) -> tuple[float, float]:
+    K = np.asarray(calib["K_thrL"], dtype=np.float64)
+    return float(K[0, 2]), float(K[1, 2])
+
+
+def _png_header(data: bytes, path: Path) -> tuple[int, int, int, int]:
+    """(bit depth, colour type, height, width) from the IHDR chunk, which decoders hide (Pillow reads 16-bit RGB as
+    8-bit, OpenCV converts silently)."""
+    if len(data) < 33 or data[:8] != _PNG_SIGNATURE or data[12:16] != b"IHDR":
         raise ValueError(f"not a readable PNG file: {path}")
-    return head[24], head[25]
+    width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    return data[24], data[25], height, width
+
+
+def _decode_png(path: Path, kind: str, *, header_only: bool = False) -> tuple[np.ndarray | None, tuple[int, int]]:
+    """Check an MS^2 PNG's header and decode it with OpenCV: ``(array, (H, W))``; RGB comes in OpenCV's BGR order.
+
+    The file is read once (its header is checked from the same bytes that are decoded).
+    """
+    if kind not in _PNG_KINDS:
+        raise ValueError(f"kind must be one of {tuple(_PNG_KINDS)}, got {kind!r}")
+    try:
+        with open(path, "rb") as file:
+            data = file.read(33) if header_only else file.read()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"MS^2 {kind} image not found: {path}") from None
+    except IsADirectoryError:
+        raise ValueError(f"MS^2 {kind} image {path} is a folder, not a PNG file") from None
+    bit_depth, color_type, height, width = _png_header(data, path)
+    want_depth, want_types, description = _PNG_KINDS[kind]
+    if bit_depth != want_depth or color_type not in want_types:
+        found = f"{bit_depth}-bit {_PNG_COLOR_TYPES.get(color_type, f'colour type {color_type}')}"
+        raise ValueError(f"MS^2 {kind} image {path} must be {description}, got a {found} PNG")
+    if header_only:
+        return None, (height, width)
+    array = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    expected = (height, width, 3) if kind == "rgb" else (height, width)
+    if array is None or array.shape[:2] != expected[:2]:  # OpenCV returns None for truncated or corrupt data
+        raise ValueError(f"cannot read PNG {path}: OpenCV could not decode it (truncated or corrupt data)")
+    if kind == "rgb" and array.shape[2] == 4:  # RGBA: the alpha channel is dropped
+        array = array[..., :3]
+    return array, (height, width)
+
+
+def read_png_size(path: str | os.PathLike[str], kind: str) -> tuple[int, int]:
+    """``(H, W)`` of an MS^2 PNG from its header (nothing is decoded); the bit depth is checked as in ``read_png``."""
+    return _decode_png(Path(path), kind, header_only=True)[1]
 
 
 def read_png(path: str | os.PathLike[str], kind: str) -> np.ndarray:
@@ -230,32 +324,23 @@ def read_png(path: str | os.PathLike[str], kind: str) -> np.ndarray:
             ``"rgb"`` (8-bit RGB; an alpha channel is dropped).
 
     Returns:
-        ``(H, W)`` uint16 for thermal and depth, ``(H, W, 3)`` uint8 for RGB.
+        ``(H, W)`` uint16 for thermal and depth, ``(H, W, 3)`` uint8 for RGB (in R, G, B order).
 
     Raises:
         FileNotFoundError: the file is missing.
         ValueError: the file is not a readable PNG or has another bit depth or colour type; the message names the
             path, what was expected and what was found.
     """
-    if kind not in _PNG_KINDS:
-        raise ValueError(f"kind must be one of {tuple(_PNG_KINDS)}, got {kind!r}")
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"MS^2 {kind} image not found: {path}")
-    bit_depth, color_type = _png_header(path)
-    want_depth, want_types, description = _PNG_KINDS[kind]
-    if bit_depth != want_depth or color_type not in want_types:
-        found = f"{bit_depth}-bit {_PNG_COLOR_TYPES.get(color_type, f'colour type {color_type}')}"
-        raise ValueError(f"MS^2 {kind} image {path} must be {description}, got a {found} PNG")
-    try:
-        with Image.open(path) as image:
-            image.load()
-            array = np.array(image)  # a writable copy: torch.from_numpy warns on read-only arrays
-    except (OSError, SyntaxError, ValueError) as error:  # Pillow's errors for truncated or corrupt data
-        raise ValueError(f"cannot read PNG {path}: {error}") from error
+    array, _ = _decode_png(Path(path), kind)
     if kind == "rgb":
-        return np.ascontiguousarray(array[..., :3], dtype=np.uint8)
-    return array.astype(np.uint16, copy=False)
+        return np.ascontiguousarray(array[..., ::-1])
+    return array
+
+
+def worker_init(worker_id: int) -> None:
+    """``DataLoader(worker_init_fn=...)``: one OpenCV thread per worker (the workers are the parallelism; OpenCV's
+    own thread pool in every worker would oversubscribe the CPUs)."""
+    cv2.setNumThreads(1)
 
 
 # --------------------------------------------------------------------------------------------------- tensors
@@ -337,6 +422,81 @@ def normalize_rgb(rgb: Tensor) -> Tensor:
     return ((rgb.to(torch.float64) / 255.0 - mean) / std).to(torch.float32)
 
 
+def normalize_thermal_batch(raw: Tensor) -> Tensor:
+    """``normalize_thermal`` of a batch, on any device: ``(B, 1, H, W)`` float counts -> ``(B, 3, H, W)`` float32.
+
+    Each image is clipped to its own 1st and 99th percentile (linear interpolation, as numpy), min-maxed to [0, 1]
+    and mean/std normalized (the division by ``2**14`` is left out: the min-max undoes it). A flat image maps to 0
+    before the mean/std step. The 3 channels are a stride-0 view of one.
+
+    Example:
+        >>> raw = torch.linspace(3000, 6000, 200).reshape(1, 1, 10, 20)
+        >>> torch.allclose(normalize_thermal_batch(raw)[0], normalize_thermal(raw[0]), atol=1e-5)
+        True
+    """
+    if raw.ndim != 4 or raw.shape[1] != 1 or not raw.is_floating_point():
+        raise ValueError(
+            f"raw thermal must be a float tensor of shape (B, 1, H, W), got {raw.dtype} {tuple(raw.shape)}"
+        )
+    x = raw.float()
+    flat = x.flatten(1)
+    n = flat.shape[1]
+    ordered = flat.sort(dim=1).values
+    bounds = []
+    for q in (0.01, 0.99):  # numpy's "linear" method: the value at the fractional position q * (n - 1)
+        position = q * (n - 1)
+        below = int(position)
+        above = min(below + 1, n - 1)
+        a, b = ordered[:, below], ordered[:, above]
+        bounds.append(a + (b - a) * (position - below))
+    low, high = (bound.view(-1, 1, 1, 1) for bound in bounds)
+    span = high - low
+    scale = torch.where(span > 0, 1.0 / (THERMAL_STD * torch.where(span > 0, span, 1.0)), 0.0)
+    out = (torch.minimum(torch.maximum(x, low), high) - low) * scale - THERMAL_MEAN / THERMAL_STD
+    return out.expand(-1, 3, -1, -1)
+
+
+def preprocess_batch(batch: Mapping[str, Any]) -> dict[str, Any]:
+    """Finish a batch of ``MS2Dataset(..., preprocess="device")`` on its device: the same keys and values as the
+    worker-side preprocessing (``preprocess="worker"``).
+
+    Thermal ``(B, 1, H, W)`` float counts -> ``normalize_thermal_batch``; RGB ``(B, 3, H, W)`` uint8 -> ImageNet
+    mean/std float32, and ``confidence`` (``confidence_right``) = ``luminance_confidence`` of the uint8 image. Other
+    keys are passed through. Call it after moving the batch to the device (the uint8 images are 4x smaller to move).
+
+    Example:
+        >>> batch = {"thermal": torch.rand(2, 1, 8, 12) * 1000, "rgb": torch.zeros(2, 3, 8, 12, dtype=torch.uint8)}
+        >>> out = preprocess_batch(batch)
+        >>> out["thermal"].shape, out["rgb"].dtype, out["confidence"].tolist()
+        (torch.Size([2, 3, 8, 12]), torch.float32, [0.0, 0.0])
+    """
+    out = dict(batch)
+    for key in ("thermal", "thermal_right"):
+        if key not in batch:
+            continue
+        raw = batch[key]
+        if raw.ndim != 4 or raw.shape[1] != 1 or not raw.is_floating_point():
+            raise ValueError(
+                f"preprocess_batch: {key} must be float (B, 1, H, W) counts (a preprocess='device' batch), "
+                f"got {raw.dtype} {tuple(raw.shape)}"
+            )
+        out[key] = normalize_thermal_batch(raw)
+    for key in ("rgb", "rgb_right"):
+        if key not in batch:
+            continue
+        image = batch[key]
+        if image.dtype != torch.uint8 or image.ndim != 4 or image.shape[1] != 3:
+            raise ValueError(
+                f"preprocess_batch: {key} must be uint8 (B, 3, H, W) (a preprocess='device' batch), "
+                f"got {image.dtype} {tuple(image.shape)}"
+            )
+        out["confidence" + key.removeprefix("rgb")] = luminance_confidence(image, max_value=255.0)
+        mean = torch.tensor(IMAGENET_MEAN, device=image.device).view(1, 3, 1, 1)
+        std = torch.tensor(IMAGENET_STD, device=image.device).view(1, 3, 1, 1)
+        out[key] = (image.float() / 255.0 - mean) / std
+    return out
+
+
 # --------------------------------------------------------------------------------------------------- dataset
 
 
@@ -356,12 +516,16 @@ class MS2Dataset(Dataset):
         sample_step: keep every n-th frame of each sequence; default 1 for train, 3 for val, 10 for the tests.
         max_thermal: the divisor of the raw counts (the sensor is treated as 14-bit).
         seed: seed of the augmentation; ``None`` draws it from torch's default generator (see below).
+        preprocess: ``"worker"`` (the items below) or ``"device"``: the items hold the resampled raw images
+            (``thermal`` ``(1, H, W)`` float32 counts after the photometric augmentation, ``rgb`` ``(3, H, W)``
+            uint8, no ``confidence``) and ``preprocess_batch`` finishes a batch on the training device.
 
     Item (a dict; ``H, W = img_size``):
-        - ``thermal``: ``(3, H, W)`` float32, MSCRF-normalized left thermal; ``thermal_right`` the same, in stereo.
+        - ``thermal``: ``(3, H, W)`` float32, MSCRF-normalized left thermal (the 3 channels are a stride-0 view of
+          one); ``thermal_right`` the same, in stereo.
         - ``rgb``: ``(3, H, W)`` float32, left RGB resized to ``img_size`` (bilinear, antialiased: it is a
-          downscale), ``/ 255``, ImageNet mean/std; ``rgb_right`` in stereo. Not registered to the thermal image
-          (separate rigs): same token grid, not the same pixels.
+          downscale; resampled from uint8 to uint8), ``/ 255``, ImageNet mean/std; ``rgb_right`` in stereo. Not
+          registered to the thermal image (separate rigs): same token grid, not the same pixels.
         - ``confidence``: ``()`` float32, ``luminance_confidence`` of the resized 0..255 left RGB (as augmented);
           ``confidence_right`` for the right RGB in stereo.
         - ``depth``: ``(1, H, W)`` float32 metres of the left thermal view, 0 where missing (nearest-neighbour
@@ -376,19 +540,27 @@ class MS2Dataset(Dataset):
     swap the views, would leave the new left view without ground truth: in stereo the flip is off); a zoom of
     1-1.15x (bilinear for images, nearest for depth so depth values are kept) and a random crop back to
     ``img_size``, the same window for both views so the disparity stays ``baseline * fx / depth`` with ``fx``
-    scaled by the zoom.
+    scaled by the zoom. The zoom and crop are folded into the one resize of each file: every image is resampled
+    once, from its own size to the zoomed grid, then cropped (the same window for every modality).
 
     Reproducibility: each item's draws come from its own ``torch.Generator``, seeded from
     ``(seed, epoch, index)`` when ``seed`` is given (independent of workers and order; call ``set_epoch`` each
     epoch, before the ``DataLoader`` iterator is created, to change the draws), and otherwise from one number drawn
     from torch's default generator. The DataLoader seeds that generator in each worker from the main process's RNG
     (``torch.initial_seed()`` of a worker is ``base_seed + worker_id``), so ``torch.manual_seed`` makes a run
-    reproducible for a given ``num_workers``, and the draws change every epoch.
+    reproducible for a given ``num_workers``, and the draws change every epoch. The epoch lives in shared memory,
+    so ``set_epoch`` also reaches ``persistent_workers``.
+
+    Image sizes: within a sequence, every thermal, right thermal and depth file must have the size of the
+    sequence's first thermal frame, and every RGB file the size of its first RGB frame (checked from each file's
+    header at load); the calibration's principal point must lie inside that thermal image (a calibration of
+    another image size would scale ``fx`` wrongly).
 
     Raises:
         FileNotFoundError: a split file, a listed sequence, its calibration, or a frame's RGB, right or ground-truth
             file is missing (checked at construction; the message names the path).
-        ValueError: an unreadable PNG or one of an unexpected bit depth (at load), or a bad argument.
+        ValueError: an unreadable PNG, one of an unexpected bit depth or of another size than its modality's in
+            the sequence (at load; the message names the file and both sizes), or a bad argument.
     """
 
     def __init__(
@@ -404,6 +576,7 @@ class MS2Dataset(Dataset):
         sample_step: int | None = None,
         max_thermal: float = THERMAL_MAX,
         seed: int | None = None,
+        preprocess: str = "worker",
     ) -> None:
         self.root = Path(root)
         self.split = canonical_split(split)
@@ -424,16 +597,33 @@ class MS2Dataset(Dataset):
         if seed is not None and not isinstance(seed, int):
             raise ValueError(f"seed must be an int or None, got {seed!r}")
         self.seed = seed
-        self.epoch = 0
+        if preprocess not in PREPROCESS_CHOICES:
+            raise ValueError(f"preprocess must be one of {PREPROCESS_CHOICES}, got {preprocess!r}")
+        self.preprocess = preprocess
+        self._epoch = torch.zeros((), dtype=torch.int64).share_memory_()
 
         self.sequences = read_split_file(split_file_path(self.root, self.split))
         self.samples: list[tuple[str, str]] = []
         self.calib: dict[str, tuple[float, float]] = {}  # seq -> (baseline m, raw fx px)
+        self.image_sizes: dict[str, dict[str, tuple[int, int]]] = {}  # seq -> {"thermal": (H, W), "rgb": (H, W)}
         for seq in self.sequences:
             frames = list_frames(self.root, seq)[:: self.sample_step]
             self._check_frames(seq, frames)
             calib_path = self.root / "sync_data" / seq / "calib.npy"
-            self.calib[seq] = calib_baseline_fx(read_calib(calib_path), source=str(calib_path))
+            calib = read_calib(calib_path)
+            self.calib[seq] = calib_baseline_fx(calib, source=str(calib_path))
+            first = {key: folder / f"{frames[0]}.png" for key, (folder, _) in self._folders(seq).items()}
+            sizes = {"thermal": read_png_size(first["thermal"], "thermal")}
+            if self.with_rgb:
+                sizes["rgb"] = read_png_size(first["rgb"], "rgb")
+            (height, width), (cx, cy) = sizes["thermal"], _principal_point(calib)
+            if not (0 < cx < width and 0 < cy < height):
+                raise ValueError(
+                    f"MS^2 calibration {calib_path}: the principal point ({cx:.4g}, {cy:.4g}) lies outside the "
+                    f"{width}x{height} thermal images of the sequence (as {first['thermal']}): the calibration is "
+                    "of another image size"
+                )
+            self.image_sizes[seq] = sizes
             self.samples.extend((seq, frame) for frame in frames)
 
     def _folders(self, seq: str) -> dict[str, tuple[Path, str]]:
@@ -463,9 +653,13 @@ class MS2Dataset(Dataset):
     def __len__(self) -> int:
         return len(self.samples)
 
+    @property
+    def epoch(self) -> int:
+        return int(self._epoch)
+
     def set_epoch(self, epoch: int) -> None:
         """Change the augmentation draws of a seeded dataset (as ``DistributedSampler.set_epoch``)."""
-        self.epoch = int(epoch)
+        self._epoch.fill_(int(epoch))
 
     def paths(self, index: int) -> dict[str, Path]:
         """The files item ``index`` reads, by item key (``thermal``, ``thermal_right``, ``rgb``, ... ``depth``)."""
@@ -481,52 +675,9 @@ class MS2Dataset(Dataset):
         state = np.random.SeedSequence(entropy).generate_state(2, dtype=np.uint32)
         return torch.Generator().manual_seed(int(state[0]) << 31 | int(state[1]) >> 1)
 
-    def __getitem__(self, index: int) -> dict[str, Any]:
-        if not -len(self) <= index < len(self):
-            raise IndexError(f"index {index} out of range for {len(self)} samples")
-        index = index % len(self)
-        seq, frame = self.samples[index]
-        paths = self.paths(index)
-        size = self.img_size
-
-        raw = torch.from_numpy(read_png(paths["thermal"], "thermal").astype(np.float64))[None]
-        raw_width = raw.shape[-1]
-        thermal = {"thermal": resize_bilinear(raw, size)}
-        if self.stereo:
-            raw_right = torch.from_numpy(read_png(paths["thermal_right"], "thermal").astype(np.float64))[None]
-            thermal["thermal_right"] = resize_bilinear(raw_right, size)
-        rgb = {}
-        for key in ("rgb", "rgb_right"):
-            if key in paths:
-                image = torch.from_numpy(read_png(paths[key], "rgb")).permute(2, 0, 1).to(torch.float64)
-                rgb[key] = resize_bilinear(image, size, antialias=True).clamp(0.0, 255.0)
-        depth = torch.from_numpy(read_png(paths["depth"], "depth").astype(np.float64))[None] / DEPTH_SCALE
-        depth = resize_nearest(depth, size)
-
-        baseline, fx_raw = self.calib[seq]
-        fx = fx_raw * size[1] / raw_width
-        if self.augment:
-            thermal, rgb, depth, zoom = self._augment(thermal, rgb, depth, self._generator(index))
-            fx *= zoom
-
-        item: dict[str, Any] = {
-            key: normalize_thermal(value, max_value=self.max_thermal) for key, value in thermal.items()
-        }
-        for key, image in rgb.items():
-            item[key] = normalize_rgb(image)
-            suffix = key.removeprefix("rgb")
-            item["confidence" + suffix] = luminance_confidence(image[None].float(), max_value=255.0)[0]
-        item["depth"] = depth.to(torch.float32)
-        item["baseline"] = torch.tensor(baseline, dtype=torch.float32)
-        item["fx"] = torch.tensor(fx, dtype=torch.float32)
-        item["seq"] = seq
-        item["frame"] = frame
-        return item
-
-    def _augment(
-        self, thermal: dict[str, Tensor], rgb: dict[str, Tensor], depth: Tensor, generator: torch.Generator
-    ) -> tuple[dict[str, Tensor], dict[str, Tensor], Tensor, float]:
-        """One draw applied to every image; returns the images and the horizontal zoom factor."""
+    def _draw(self, generator: torch.Generator) -> _Draw:
+        """MSCRF's augmentation draws, in the order (and from the generator calls) of the previous reader, so a seed
+        gives the same brightness, contrast, flip, zoom and crop window as before."""
 
         def uniform(low: float, high: float) -> float:
             return low + (high - low) * float(torch.rand((), generator=generator, dtype=torch.float64))
@@ -536,19 +687,156 @@ class MS2Dataset(Dataset):
         flip = float(torch.rand((), generator=generator)) < 0.5 and not self.stereo
         zoom = uniform(*ZOOM_RANGE)
         H, W = self.img_size
-        zoomed = (round(H * zoom), round(W * zoom))
-        top = int(torch.randint(0, zoomed[0] - H + 1, (), generator=generator))
-        left = int(torch.randint(0, zoomed[1] - W + 1, (), generator=generator))
+        grid = (round(H * zoom), round(W * zoom))
+        top = int(torch.randint(0, grid[0] - H + 1, (), generator=generator))
+        left = int(torch.randint(0, grid[1] - W + 1, (), generator=generator))
+        return _Draw(grid, top, left, flip, brightness, contrast)
 
-        def geometric(image: Tensor, nearest: bool = False) -> Tensor:
-            if flip:
-                image = image.flip(-1)
-            image = resize_nearest(image, zoomed) if nearest else resize_bilinear(image, zoomed)
-            return image[:, top : top + H, left : left + W]
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} samples")
+        index = index % len(self)
+        seq, frame = self.samples[index]
+        paths = self.paths(index)
+        sizes = self.image_sizes[seq]
+        draw = self._draw(self._generator(index)) if self.augment else _Draw(self.img_size, 0, 0, False, 0.0, 1.0)
+        device = self.preprocess == "device"
+        item: dict[str, Any] = {}
+        for key in ("thermal", "thermal_right"):
+            if key in paths:
+                raw = self._load(paths[key], "thermal", sizes["thermal"], seq)
+                item[key] = self._thermal(raw, draw, device)
+        for key in ("rgb", "rgb_right"):
+            if key in paths:
+                bgr = self._load(paths[key], "rgb", sizes["rgb"], seq)
+                item.update(self._rgb(bgr, draw, key, device))
+        depth = self._load(paths["depth"], "depth", sizes["thermal"], seq)
+        item["depth"] = torch.from_numpy(_nearest(depth, draw, self.img_size).astype(np.float32) / DEPTH_SCALE)[None]
+        baseline, fx_raw = self.calib[seq]
+        # fx of the returned pixels: scaled by the resize and the zoom (the grid is the zoomed image).
+        item["baseline"] = torch.tensor(baseline, dtype=torch.float32)
+        item["fx"] = torch.tensor(fx_raw * draw.grid[1] / sizes["thermal"][1], dtype=torch.float32)
+        item["seq"] = seq
+        item["frame"] = frame
+        return item
 
-        thermal = {
-            key: geometric(adjust_thermal(image, brightness, contrast, max_value=self.max_thermal))
-            for key, image in thermal.items()
-        }
-        rgb = {key: geometric(image) for key, image in rgb.items()}
-        return thermal, rgb, geometric(depth, nearest=True), zoomed[1] / W
+    def _load(self, path: Path, kind: str, size: tuple[int, int], seq: str) -> np.ndarray:
+        array, found = _decode_png(path, kind)
+        if found != size:
+            modality = "RGB" if kind == "rgb" else "thermal and depth"
+            raise ValueError(
+                f"MS^2 {kind} image {path} is {found[1]}x{found[0]} (W x H), but the {modality} images of sequence "
+                f"{seq} are {size[1]}x{size[0]} (its first frame): every file of a frame must have its modality's "
+                "size, or the ground truth would be misaligned"
+            )
+        return array
+
+    def _thermal(self, raw: np.ndarray, draw: _Draw, device: bool) -> Tensor:
+        # Shift by the (integer) minimum before float32: exact, and it keeps the float32 resolution of the counts
+        # (the percentile min-max that follows is shift invariant; the augmentation's clip is shifted with it).
+        offset = 0.0 if device else float(raw.min())
+        x = raw.astype(np.float32)
+        if offset:
+            x -= np.float32(offset)
+        mean = float(x.mean(dtype=np.float64)) if self.augment else 0.0
+        x = _crop(_resize_linear(x, draw.grid), draw, self.img_size)
+        if self.augment:  # adjust_thermal: (x - mean) * contrast + mean + brightness, clipped to the sensor range
+            x = x * np.float32(draw.contrast)
+            x += np.float32(mean * (1.0 - draw.contrast) + draw.brightness)
+            np.clip(x, -offset, self.max_thermal - offset, out=x)
+        if device:
+            return torch.from_numpy(np.ascontiguousarray(x))[None]
+        return torch.from_numpy(_normalize_thermal_np(x))[None].expand(3, -1, -1)
+
+    def _rgb(self, bgr: np.ndarray, draw: _Draw, key: str, device: bool) -> dict[str, Tensor]:
+        image = torch.from_numpy(bgr).permute(2, 0, 1)[None]  # a channels-last view: torch's fast uint8 path
+        if tuple(image.shape[-2:]) != draw.grid:
+            image = F.interpolate(image, size=draw.grid, mode="bilinear", align_corners=False, antialias=True)
+        hwc = _crop(image[0].permute(1, 2, 0).numpy(), draw, self.img_size)
+        if device:
+            return {key: torch.from_numpy(np.ascontiguousarray(hwc[..., ::-1].transpose(2, 0, 1)))}
+        values = hwc.astype(np.float32)
+        mean, std = cv2.meanStdDev(cv2.transform(values, _LUMA_BGR))
+        confidence = (float(mean[0, 0]) + float(std[0, 0]) / 0.5) / 2  # Eq. 11, contrast_norm="max"
+        out = np.empty((3, *self.img_size), dtype=np.float32)
+        for channel in range(3):  # (v / 255 - mean) / std as one multiply-add; OpenCV's channels are B, G, R
+            np.multiply(values[..., 2 - channel], np.float32(1.0 / (255.0 * IMAGENET_STD[channel])), out=out[channel])
+            out[channel] -= np.float32(IMAGENET_MEAN[channel] / IMAGENET_STD[channel])
+        suffix = key.removeprefix("rgb")
+        return {key: torch.from_numpy(out), "confidence" + suffix: torch.tensor(confidence, dtype=torch.float32)}
+
+
+class _Draw(NamedTuple):
+    """One item's augmentation: every image is resized to ``grid`` and cropped at ``(top, left)`` to ``img_size``
+    (mirrored when ``flip``); brightness and contrast act on the thermal counts."""
+
+    grid: tuple[int, int]
+    top: int
+    left: int
+    flip: bool
+    brightness: float
+    contrast: float
+
+
+def _resize_linear(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Half-pixel bilinear (as ``resize_bilinear``), float32 weights in OpenCV; no copy at the same size."""
+    if image.shape[:2] == size:
+        return image
+    return cv2.resize(image, (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
+
+
+def _crop(image: np.ndarray, draw: _Draw, size: tuple[int, int]) -> np.ndarray:
+    """The ``size`` window of a ``draw.grid`` image (a view). A flip of the grid image followed by the crop at
+    ``left`` is the mirrored crop at ``grid_w - left - W``, flipped: the resize commutes with the flip."""
+    H, W = size
+    if image.shape[:2] == size:
+        return image[:, ::-1] if draw.flip else image
+    rows = slice(draw.top, draw.top + H)
+    if draw.flip:
+        start = draw.grid[1] - draw.left - W
+        return image[rows, start : start + W][:, ::-1]
+    return image[rows, draw.left : draw.left + W]
+
+
+def _nearest(depth: np.ndarray, draw: _Draw, size: tuple[int, int]) -> np.ndarray:
+    """Nearest-neighbour resample (as ``resize_nearest``: input index ``floor((i + 0.5) * in / out)``) of the crop
+    window of the grid, by index arrays: only the kept pixels are gathered, and values are only ever copied. A flip
+    mirrors the input first, as the previous reader did (mirroring the output instead differs at exact ties)."""
+    H, W = size
+    rows = np.arange(draw.top, draw.top + H)
+    cols = np.arange(draw.left, draw.left + W)
+    height, width = depth.shape
+    src_rows = np.minimum(((rows + 0.5) * (height / draw.grid[0])).astype(np.int64), height - 1)
+    src_cols = np.minimum(((cols + 0.5) * (width / draw.grid[1])).astype(np.int64), width - 1)
+    if draw.flip:
+        src_cols = width - 1 - src_cols
+    return depth.take(src_rows, axis=0).take(src_cols, axis=1)
+
+
+def _normalize_thermal_np(x: np.ndarray) -> np.ndarray:
+    """``normalize_thermal`` of one ``(H, W)`` float32 image (any shift of the counts), one channel, float32.
+
+    The percentiles come from one ``np.partition`` (O(n), not a sort) and are interpolated linearly as numpy's
+    default; the clip, min-max and mean/std are one fused multiply-add (after the clip the minimum and maximum are
+    the percentiles themselves).
+    """
+    flat = x.reshape(-1)
+    n = flat.size
+    positions = (0.01 * (n - 1), 0.99 * (n - 1))
+    below = [int(p) for p in positions]
+    part = np.partition(flat, below)  # part[k] is the k-th smallest; everything after it is no smaller
+    bounds = []
+    for p, k in zip(positions, below, strict=True):
+        # The (k + 1)-th smallest is the smallest of what follows k (up to the next pivot, or to the end).
+        after = part[k + 1 : below[1] + 1] if k == below[0] < below[1] else part[k + 1 :]
+        a = float(part[k])
+        b = float(after.min()) if after.size else a
+        bounds.append(a + (b - a) * (p - k))
+    low, high = bounds
+    if not high > low:
+        return np.full(x.shape, -THERMAL_MEAN / THERMAL_STD, dtype=np.float32)
+    out = np.clip(x, np.float32(low), np.float32(high))
+    out -= np.float32(low)
+    out *= np.float32(1.0 / (THERMAL_STD * (high - low)))
+    out -= np.float32(THERMAL_MEAN / THERMAL_STD)
+    return out

@@ -57,6 +57,7 @@ _EXAMPLES = str(Path(__file__).resolve().parent)
 if _EXAMPLES not in sys.path:  # the sibling example modules, when run as a script or imported from the tests
     sys.path.insert(0, _EXAMPLES)
 
+import ms2  # noqa: E402
 from ms2 import MS2Dataset  # noqa: E402
 from mscrf import (  # noqa: E402
     MATCHING_FEATURES,
@@ -90,6 +91,18 @@ TEST_SPLITS = (("test_day", "Day"), ("test_night", "Night"), ("test_rainy", "Rai
 VERIFICATION_CHOICES = ("weight", "scale_student", "scale_teacher", "none")
 METRIC_MAX_DISP = 192.0  # the MSCRF stereo test: disparity metrics over 0 < gt < 192
 
+WORKERS_CAP = 16  # beyond this, more loader processes mostly add memory (each holds a copy of the dataset)
+PREFETCH_FACTOR = 4  # batches each worker keeps ready: covers the spread of per-batch decode times
+
+
+def default_workers() -> int:
+    """DataLoader workers per process: the CPUs this process may run on (affinity, not the machine's count), shared
+    by the processes of this node (torchrun's LOCAL_WORLD_SIZE), minus one for the training loop, capped."""
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    per_process = cpus // max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+    return max(0, min(WORKERS_CAP, per_process - 1))
+
+
 # Defaults of the flags that --synthetic, --resume or a checkpoint can change (None in the parser = not given).
 # MSCRF: 30 epochs x batch 6 (mono), 40 epochs x batch 4 (stereo), at most 5000 batches an epoch, 256 x 640.
 REAL_DEFAULTS: dict[str, Any] = {
@@ -101,7 +114,7 @@ REAL_DEFAULTS: dict[str, Any] = {
     "batch_size": {"mono": 6, "stereo": 4},
     "lr": 1e-4,
     "max_steps": 5000,
-    "workers": min(4, os.cpu_count() or 1),
+    "workers": default_workers(),
     "log_every": 10,
     "max_disp": 192,
 }
@@ -185,7 +198,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--depth-folder", default=None, help="ground-truth folder under proj_depth/<seq>/thr/")
     g.add_argument("--img-size", type=int, nargs=2, default=None, metavar=("H", "W"), help="input size [256 640]")
-    g.add_argument("--workers", type=int, default=None, help="DataLoader workers per process [min(4, CPUs)]")
+    g.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help=f"DataLoader workers per process [the CPUs of the process's affinity / processes per node - 1, at most "
+        f"{WORKERS_CAP}; --synthetic 0]",
+    )
+    g.add_argument(
+        "--preprocess",
+        choices=ms2.PREPROCESS_CHOICES,
+        default=None,
+        help="where the thermal percentile clip, the normalizations and the RGB confidence run: in the loader "
+        "workers, or batched on the training device (the workers then only decode and resample) [worker]",
+    )
     g = p.add_argument_group("model")
     g.add_argument("--mode", choices=("mono", "stereo"), default=None, help="mono or stereo network [mono]")
     g.add_argument("--backbone", default=None, help="timm encoder of the thermal student [vit_base_patch16_dinov3]")
@@ -284,6 +310,7 @@ _PLAIN_DEFAULTS: dict[str, Any] = {
     "verification": "weight",
     "seed": 0,
     "num_vis": 4,
+    "preprocess": "worker",
     "synthetic": False,
     "pretrained": False,
     "amp": False,
@@ -570,24 +597,38 @@ def make_dataset(args: argparse.Namespace, root: Path, split: str, *, train: boo
         with_rgb=with_rgb,
         augment=train,
         seed=args.seed,
+        preprocess=args.preprocess,
     )
 
 
 def make_loader(
     dataset: Dataset, args: argparse.Namespace, rt: Runtime, *, train: bool, sampler: Sampler | None = None
 ) -> DataLoader:
+    workers = args.workers
     return DataLoader(
         dataset,
         batch_size=args.batch_size,
         sampler=sampler if sampler is not None else ShardSampler(len(dataset), rt.rank, rt.world),
-        num_workers=args.workers,
+        num_workers=workers,
         pin_memory=rt.device.type == "cuda",
         drop_last=train,  # BatchNorm in the PPM cannot train on a batch of 1
+        # Workers live across epochs (MS2Dataset.set_epoch reaches them through shared memory): no restart cost.
+        persistent_workers=workers > 0,
+        prefetch_factor=PREFETCH_FACTOR if workers > 0 else None,
+        worker_init_fn=ms2.worker_init if workers > 0 else None,
     )
 
 
 def to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
     return {k: v.to(device, non_blocking=True) if isinstance(v, Tensor) else v for k, v in batch.items()}
+
+
+def device_batch(batch: Mapping[str, Any], args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
+    """A loader batch on the training device, finished there (``ms2.preprocess_batch``) under --preprocess device."""
+    batch = to_device(batch, device)
+    if getattr(args, "preprocess", "worker") == "device":
+        batch = ms2.preprocess_batch(batch)
+    return batch
 
 
 # ======================================================================================================================
@@ -782,7 +823,7 @@ def evaluate(
     base_acc = MetricAccumulator("depth", median_scaling=bool(args.median_scaling))
     saved = 0
     for batch in _progress(loader, rt, desc):
-        batch = to_device(batch, rt.device)
+        batch = device_batch(batch, args, rt.device)
         gt = batch["depth"]
         with autocast(args, rt.device):
             if stereo:
@@ -1206,7 +1247,8 @@ def _train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None
         f"({sum(p.numel() for p in model.parameters()) / 1e6:.2f} M params), "
         + (f"teacher {args.teacher_backbone}, layers {list(hs.layers)} -> {list(hs.teacher_layers)}, " if hs else "")
         + f"{h}x{w}, {len(train_set)} train / {len(val_set)} val images, {steps_per_epoch} steps x {args.epochs} "
-        f"epochs, batch {args.batch_size} x {rt.world} process(es), {rt.device}; output {output_dir}"
+        f"epochs, batch {args.batch_size} x {rt.world} process(es), {rt.device}, {args.workers} loader worker(s) a "
+        f"process (preprocessing on the {'device' if args.preprocess == 'device' else 'workers'}); output {output_dir}"
     )
     logger = Logger(output_dir, rt, append=ckpt is not None)
 
@@ -1245,7 +1287,7 @@ def _train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None
             for index, batch in enumerate(bar):
                 if index >= steps_per_epoch:
                     break
-                batch = to_device(batch, rt.device)
+                batch = device_batch(batch, args, rt.device)
                 with autocast(args, rt.device):
                     losses = net(batch)
                 optimizer.zero_grad(set_to_none=True)

@@ -212,7 +212,7 @@ def test_rgb_at_thermal_size_imagenet_normalized_and_confidence(tmp_path: Path) 
 
 def test_rgb_downscale_is_antialiased(tmp_path: Path) -> None:
     """A 2x downscale of RGB filters with the triangle kernel [1, 3, 3, 1] / 8 (a plain bilinear would take the
-    mean of 2 pixels and alias the 1.9x MS^2 downscale)."""
+    mean of 2 pixels and alias the 1.9x MS^2 downscale). The resize is uint8 to uint8: within one grey level."""
     Tree(tmp_path)
     dataset = MS2Dataset(tmp_path, "train", img_size=(RGB_SIZE[0] // 2, RGB_SIZE[1] // 2))
     rgb = ms2.read_png(dataset.paths(0)["rgb"], "rgb").transpose(2, 0, 1).astype(np.float64)
@@ -223,7 +223,8 @@ def test_rgb_downscale_is_antialiased(tmp_path: Path) -> None:
     reference = np.stack([reference[..., 2 * j - 1 : 2 * j + 3] @ kernel for j in range(1, RGB_SIZE[1] // 2 - 1)], -1)
     mean, std = np.array(ms2.IMAGENET_MEAN)[:, None, None], np.array(ms2.IMAGENET_STD)[:, None, None]
     got = dataset[0]["rgb"].numpy()[:, 1:-1, 1:-1] * std + mean
-    np.testing.assert_allclose(got * 255, reference, atol=1e-3)
+    np.testing.assert_allclose(got * 255, reference, atol=1.0)
+    assert np.abs(got * 255 - np.round(got * 255)).max() < 1e-3  # whole grey levels
 
 
 def test_depth_is_png_over_256_and_nearest_resized(tree: Tree) -> None:
@@ -398,10 +399,11 @@ def test_stereo_augmentation_never_flips(tmp_path: Path, monkeypatch: pytest.Mon
     plain = MS2Dataset(tmp_path, "train", img_size=(16, 40), stereo=True)
     for stereo in (True, False):
         dataset = MS2Dataset(tmp_path, "train", img_size=(16, 40), stereo=stereo, augment=True, seed=1)
-        same = [torch.equal(dataset[i]["thermal"], plain[i]["thermal"]) for i in range(len(dataset))]
+        # Brightness and contrast change the float32 normalized values by rounding only (< 1e-5).
+        same = [torch.allclose(dataset[i]["thermal"], plain[i]["thermal"], atol=1e-5) for i in range(len(dataset))]
         if stereo:
             assert all(same)
-            assert torch.equal(dataset[0]["thermal_right"], plain[0]["thermal_right"])
+            assert torch.allclose(dataset[0]["thermal_right"], plain[0]["thermal_right"], atol=1e-5)
         else:
             assert not all(same)
 
@@ -554,3 +556,212 @@ def test_bad_arguments_are_rejected(tree: Tree) -> None:
         MS2Dataset(tree.root, "train", depth_folder="")
     with pytest.raises(IndexError):
         MS2Dataset(tree.root, "val", img_size=RAW_SIZE)[5]
+
+
+# ------------------------------------------------------------------------------------ sizes, calib, split files
+
+
+def _replace_png(path: Path, array: np.ndarray) -> None:
+    path.unlink()
+    _save(path, array)
+
+
+@pytest.mark.parametrize(
+    ("relative", "array", "stereo"),
+    [
+        ("proj_depth/{seq}/thr/depth_filtered/000001.png", np.full((4, 6), 2560, dtype=np.uint16), False),
+        ("proj_depth/{seq}/thr/depth_filtered/000001.png", np.full((8, 8), 2560, dtype=np.uint16), False),
+        ("sync_data/{seq}/thr/img_right/000001.png", np.full((4, 6), 4000, dtype=np.uint16), True),
+        ("sync_data/{seq}/thr/img_left/000001.png", np.full((1, 1), 4000, dtype=np.uint16), False),
+        ("sync_data/{seq}/rgb/img_left/000001.png", np.full((3, 5, 3), 100, dtype=np.uint8), False),
+        ("sync_data/{seq}/rgb/img_right/000001.png", np.full((*RAW_SIZE, 3), 100, dtype=np.uint8), True),
+    ],
+)
+def test_a_file_of_another_size_than_its_modality_is_named_with_both_sizes(
+    tree: Tree, relative: str, array: np.ndarray, stereo: bool
+) -> None:
+    dataset = MS2Dataset(tree.root, "train", img_size=(16, 24), stereo=stereo)
+    dataset[0]  # frame 000000 is fine
+    path = tree.root / relative.format(seq=tree.seq())
+    _replace_png(path, array)
+    expected = RGB_SIZE if "rgb" in relative else RAW_SIZE
+    found = f"{array.shape[1]}x{array.shape[0]}"
+    with pytest.raises(ValueError, match=re.escape(str(path)) + f" is {found}.*{expected[1]}x{expected[0]}"):
+        dataset[1]
+
+
+def test_calibration_of_another_image_size_is_refused(tree: Tree) -> None:
+    """A sequence of 1 x 1 thermal frames with a calibration of 12 x 8 images would scale fx by 80 (issue 11: fx
+    3877.9 instead of 48.5): the principal point outside the image names the calibration and the size."""
+    seq = tree.seq()
+    for folder in (
+        "sync_data/{seq}/thr/img_left",
+        "sync_data/{seq}/thr/img_right",
+        "proj_depth/{seq}/thr/depth_filtered",
+    ):
+        for path in (tree.root / folder.format(seq=seq)).iterdir():
+            _replace_png(path, np.full((1, 1), 4000, dtype=np.uint16))
+    with pytest.raises(ValueError, match=re.escape(str(tree.root / "sync_data" / seq / "calib.npy")) + ".*1x1"):
+        MS2Dataset(tree.root, "train", img_size=(32, 80))
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("K_thrL", np.array([[np.inf, 0, CX], [0, FX, CY], [0, 0, 1]]), "non-finite"),
+        ("K_thrL", np.array([[np.nan, 0, CX], [0, FX, CY], [0, 0, 1]]), "non-finite"),
+        ("T_thrR", np.array([-np.inf, 0.0, 0.0]), "non-finite"),
+        ("K_thrL", np.array([["387.7", "0", "5.6"], ["0", "387.7", "4.7"], ["0", "0", "1"]]), "dtype <U5"),
+        ("K_thrL", "not a matrix", "dtype <U12"),
+        ("T_thrR", np.array([None, 0.0, 0.0], dtype=object), "dtype object"),
+        ("T_thrR", np.array([-303.9 + 1j, 0, 0]), "dtype complex128"),
+        ("T_thrR", np.array([True, False, False]), "dtype bool"),
+    ],
+)
+def test_calibration_values_that_are_not_finite_numbers_are_refused(
+    tree: Tree, key: str, value: object, message: str
+) -> None:
+    path = tree.root / "sync_data" / tree.seq() / "calib.npy"
+    calib = _calib()
+    calib[key] = value
+    np.save(path, np.array(calib, dtype=object), allow_pickle=True)
+    with pytest.raises(ValueError, match=re.escape(str(path)) + f".*{key}.*{re.escape(message)}"):
+        MS2Dataset(tree.root, "train", img_size=RAW_SIZE)
+
+
+def test_a_sequence_listed_twice_is_refused_with_both_lines(tree: Tree) -> None:
+    path = tree.root / "train_list.txt"
+    a, b = tree.splits["train"]
+    path.write_text(f"{a}\n{b}\n\n {a} \n")
+    with pytest.raises(ValueError, match=re.escape(str(path)) + f".*{a}.*twice.*lines 1 and 4"):
+        MS2Dataset(tree.root, "train", img_size=RAW_SIZE)
+
+
+def test_split_file_with_a_utf8_bom_is_read(tree: Tree) -> None:
+    path = tree.root / "train_list.txt"
+    path.write_bytes(b"\xef\xbb\xbf" + "\r\n".join(tree.splits["train"]).encode())
+    assert MS2Dataset(tree.root, "train", img_size=RAW_SIZE).sequences == tree.splits["train"]
+
+
+@pytest.mark.parametrize("content", ["_2021-08-06-10-59-33\n".encode("utf-16"), b"_2021-08-06-\xe9t\xe9\n"])
+def test_split_file_that_is_not_utf8_is_named(tree: Tree, content: bytes) -> None:
+    path = tree.root / "train_list.txt"
+    path.write_bytes(content)
+    with pytest.raises(ValueError, match=re.escape(str(path)) + " is not UTF-8"):
+        MS2Dataset(tree.root, "train", img_size=RAW_SIZE)
+
+
+@pytest.mark.parametrize("name", ["000003.PNG", "000003.Png", ".png", ".PNG"])
+def test_frame_file_with_an_upper_case_or_no_name_is_refused_by_name(tree: Tree, name: str) -> None:
+    folder = tree.root / "sync_data" / tree.seq() / "thr" / "img_left"
+    (folder / name).write_bytes((folder / "000000.png").read_bytes())
+    with pytest.raises(ValueError, match=re.escape(str(folder / name)) + " is not named NNNNNN.png"):
+        MS2Dataset(tree.root, "train", img_size=RAW_SIZE)
+    (folder / name).unlink()
+    (folder / "notes.txt").write_text("other files are ignored")
+    assert len(MS2Dataset(tree.root, "train", img_size=RAW_SIZE)) == 6
+
+
+# --------------------------------------------------------------------------------------------- speed paths
+
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+from bench_reader import reference_item  # noqa: E402  (the previous float64 reader, kept as the reference)
+
+
+def _grey_levels(x: torch.Tensor) -> torch.Tensor:
+    std, mean = torch.tensor(ms2.IMAGENET_STD).view(3, 1, 1), torch.tensor(ms2.IMAGENET_MEAN).view(3, 1, 1)
+    return (x.double() * std + mean) * 255
+
+
+@pytest.mark.parametrize("img_size", [RAW_SIZE, (6, 9), (10, 16), (3, 4)])
+def test_reader_equals_the_previous_float64_reader(tree: Tree, img_size: tuple[int, int]) -> None:
+    """The same operations in float32: within 1e-5 (thermal, normalized units), exactly (depth, fx, baseline); the
+    RGB resize is uint8 to uint8: within one grey level, and the confidence within 1e-3."""
+    dataset = MS2Dataset(tree.root, "train", img_size=img_size, stereo=True)
+    for index in range(len(dataset)):
+        new, old = dataset[index], reference_item(dataset, index)
+        assert set(new) == set(old)
+        for key in ("thermal", "thermal_right"):
+            torch.testing.assert_close(new[key], old[key], atol=1e-5, rtol=0)
+        for key in ("depth", "fx", "baseline"):
+            assert torch.equal(new[key], old[key]), key
+        for key in ("rgb", "rgb_right"):
+            assert (_grey_levels(new[key]) - _grey_levels(old[key])).abs().max() <= 1.0 + 1e-4
+            suffix = key.removeprefix("rgb")
+            assert new["confidence" + suffix].item() == pytest.approx(old["confidence" + suffix].item(), abs=1e-3)
+
+
+def test_augmented_reader_keeps_the_previous_draws(tmp_path: Path) -> None:
+    """The same seed gives the same brightness, contrast, flip, zoom and crop as the previous reader: at the PNG
+    size (one resample in both) thermal within 1e-5, depth and fx exactly; the RGB, resampled once instead of
+    twice, differs where the old double resample blurred (measured in docs/ms2.md)."""
+    tree = Tree(tmp_path, frames=6)
+    for stereo in (False, True):
+        dataset = MS2Dataset(tree.root, "train", img_size=RAW_SIZE, stereo=stereo, augment=True, seed=4)
+        for epoch in range(2):
+            dataset.set_epoch(epoch)
+            for index in range(len(dataset)):
+                new, old = dataset[index], reference_item(dataset, index)
+                assert torch.equal(new["fx"], old["fx"]) and torch.equal(new["depth"], old["depth"])
+                torch.testing.assert_close(new["thermal"], old["thermal"], atol=1e-5, rtol=0)
+                assert (_grey_levels(new["rgb"]) - _grey_levels(old["rgb"])).abs().mean() < 40
+
+
+@pytest.mark.parametrize(("stereo", "augment"), [(False, False), (False, True), (True, True)])
+def test_device_preprocessing_equals_the_worker_side(tree: Tree, stereo: bool, augment: bool) -> None:
+    options = dict(img_size=(10, 16), stereo=stereo, augment=augment, seed=2)
+    worker = MS2Dataset(tree.root, "train", **options)
+    device = MS2Dataset(tree.root, "train", preprocess="device", **options)
+    raw = torch.utils.data.default_collate([device[i] for i in range(4)])
+    assert raw["thermal"].shape == (4, 1, 10, 16) and raw["thermal"].dtype == torch.float32
+    assert raw["rgb"].dtype == torch.uint8 and "confidence" not in raw
+    batch = ms2.preprocess_batch(raw)  # the training device here is the CPU
+    expected = torch.utils.data.default_collate([worker[i] for i in range(4)])
+    assert set(batch) == set(expected)
+    for key, value in expected.items():
+        if isinstance(value, torch.Tensor):
+            assert batch[key].dtype == value.dtype and batch[key].shape == value.shape, key
+            torch.testing.assert_close(batch[key], value, atol=1e-5, rtol=0)
+        else:
+            assert batch[key] == value
+
+
+def test_preprocess_batch_refuses_a_worker_side_batch(tree: Tree) -> None:
+    batch = torch.utils.data.default_collate([MS2Dataset(tree.root, "train", img_size=RAW_SIZE)[0]])
+    with pytest.raises(ValueError, match="preprocess='device'"):
+        ms2.preprocess_batch(batch)
+    with pytest.raises(ValueError, match="preprocess must be one of"):
+        MS2Dataset(tree.root, "train", preprocess="gpu")
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 2), (3, 3), (7, 11), (64, 160)])
+def test_thermal_normalization_equals_numpy_percentiles(shape: tuple[int, int]) -> None:
+    rng = np.random.default_rng(sum(shape))
+    raw = rng.uniform(0, 5000, size=shape).astype(np.float32)
+    raw[0, 0] = raw.flat[-1]  # a tie
+    x = raw.astype(np.float64)
+    low, high = np.percentile(x, [1, 99])
+    clipped = np.clip(x, low, high)
+    span = clipped.max() - clipped.min()
+    unit = (clipped - clipped.min()) / span if span > 0 else np.zeros_like(x)
+    expected = (unit - 0.45) / 0.225
+    np.testing.assert_allclose(ms2._normalize_thermal_np(raw), expected, atol=1e-5)
+    batch = ms2.normalize_thermal_batch(torch.from_numpy(np.stack([raw, raw[::-1].copy()]))[:, None])
+    np.testing.assert_allclose(batch[0, 0].numpy(), expected, atol=1e-5)
+    assert batch.shape == (2, 3, *shape)
+
+
+def test_set_epoch_reaches_persistent_workers(tmp_path: Path) -> None:
+    _edge_tree(tmp_path)
+    dataset = MS2Dataset(tmp_path, "train", img_size=(16, 40), augment=True, seed=7)
+    loader = torch.utils.data.DataLoader(dataset, batch_size=3, num_workers=1, persistent_workers=True)
+    seen = []
+    for epoch in range(2):
+        dataset.set_epoch(epoch)
+        seen.append([v for batch in loader for v in batch["fx"].tolist()])
+    expected = []
+    for epoch in range(2):
+        dataset.set_epoch(epoch)
+        expected.append([dataset[i]["fx"].item() for i in range(len(dataset))])
+    assert seen == expected and seen[0] != seen[1]

@@ -365,3 +365,37 @@ def test_profile_counts_params_flops_and_time(tmp_path: Path) -> None:
     run([*flags, "--img-size", "32", "64", "--mode", "stereo"])
     stereo = json.loads((tmp_path / "profile.json").read_text())
     assert stereo["params_m"] > got["params_m"] and stereo["flops_g"] > got["flops_g"]  # two views, cost volumes
+
+
+# --------------------------------------------------------------------------------------------------- data loading
+
+
+def test_preprocess_device_with_a_worker_gives_the_same_run(mono_run: dict, tmp_path: Path) -> None:
+    """--preprocess device (normalization and confidence batched on the device, here the CPU) in one persistent
+    loader worker: the same run as the worker-side preprocessing in the main process, up to float32 rounding."""
+    argv = common(mono_run["root"], tmp_path / "device", "--teacher-kwargs", TEACHER_KWARGS, "--preprocess", "device")
+    argv[argv.index("--workers") + 1] = "1"
+    with pytest.MonkeyPatch.context() as mp_:
+        mp_.setattr(train_ms2, "SYNTHETIC_FRAMES", TINY_FRAMES)
+        stdout = run(["--synthetic", *argv])
+    assert "1 loader worker(s) a process (preprocessing on the device)" in stdout
+    assert "0 loader worker(s) a process (preprocessing on the workers)" in mono_run["stdout"]
+    expected = json.loads((mono_run["out"] / "metrics.json").read_text())
+    got = json.loads((tmp_path / "device" / "metrics.json").read_text())
+    for split in expected:
+        for key, value in expected[split].items():
+            assert got[split][key] == pytest.approx(value, rel=1e-4, abs=1e-6), (split, key)
+
+
+def test_default_workers_follow_the_affinity_and_the_processes_per_node(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    for cpus, expected in ((1, 0), (2, 1), (9, 8), (64, train_ms2.WORKERS_CAP)):
+        monkeypatch.setattr(os, "sched_getaffinity", lambda _pid, n=cpus: set(range(n)))
+        assert train_ms2.default_workers() == expected
+    monkeypatch.setattr(os, "sched_getaffinity", lambda _pid: set(range(32)))
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "4")
+    assert train_ms2.default_workers() == 7
+    args = train_ms2.resolve_args(train_ms2.build_parser().parse_args(["--synthetic"]))
+    assert args.preprocess == "worker"
+    with pytest.raises(SystemExit):
+        train_ms2.build_parser().parse_args(["--preprocess", "gpu"])
