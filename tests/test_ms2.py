@@ -765,3 +765,21 @@ def test_set_epoch_reaches_persistent_workers(tmp_path: Path) -> None:
         dataset.set_epoch(epoch)
         expected.append([dataset[i]["fx"].item() for i in range(len(dataset))])
     assert seen == expected and seen[0] != seen[1]
+
+
+@pytest.mark.parametrize(
+    "values",
+    [
+        np.array([5.0]),
+        np.array([2.0, 1.0]),
+        np.full(1000, 7.25),
+        np.r_[np.zeros(900), np.ones(100) * 1e4],  # two values: most bins empty
+        np.random.default_rng(1).normal(-300, 50, 5000),  # negative counts (a shift by the minimum)
+        np.random.default_rng(2).integers(0, 30, 4096).astype(float),  # heavy ties
+        np.r_[np.random.default_rng(3).uniform(0, 1, 2000), [1e9]],  # one outlier: everything in bin 0
+    ],
+)
+def test_histogram_select_equals_the_sorted_order(values: np.ndarray) -> None:
+    flat = values.astype(np.float32)
+    ranks = sorted({0, flat.size // 3, flat.size - 1, min(1, flat.size - 1)})
+    assert ms2._order_statistics(flat, ranks) == [float(np.sort(flat)[r]) for r in ranks]
