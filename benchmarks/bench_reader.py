@@ -11,7 +11,8 @@ it, and eval without RGB, as the evaluation reads it), interleaved item by item 
   leaves the percentile clip, the normalization and the confidence to the training device;
 - ``decode``: the same PNGs decoded with OpenCV and nothing else (the floor of any reader of these files).
 
-One thread for torch and OpenCV (a DataLoader worker is one process on one core). Printed: median ms per item,
+One thread for torch and OpenCV (a DataLoader worker is one process on one core). Times are CPU time of the
+process (user + system), so other load on the machine inflates them little. Printed: median CPU ms per item,
 items/s of one worker, the ratios to the decode floor and to the reference (medians of per-item ratios), and the
 workers needed for 100 and 300 items/s. Then the differences between the reader and the reference (and between the
 device-side and the worker-side preprocessing), in the units of docs/ms2.md.
@@ -134,17 +135,18 @@ def decode_only(dataset: MS2Dataset, index: int) -> None:
 
 
 def measure(variants: dict[str, Callable[[int], object]], indices: list[int]) -> dict[str, list[float]]:
-    """Seconds per item of every variant; the variants run back to back on the same item, in an order rotated by
-    one each item, so a change of machine load falls on all of them alike."""
+    """CPU seconds (user + system, ``time.process_time``) per item of every variant: what a worker process spends,
+    not counting the time other processes of a loaded machine hold the core. The variants run back to back on the
+    same item, in an order rotated by one each item, so a change of machine state falls on all of them alike."""
     names = list(variants)
     for name in names:  # warm up: page cache, thread pools, lazy imports
         variants[name](indices[0])
     times: dict[str, list[float]] = {name: [] for name in names}
     for turn, index in enumerate(indices):
         for name in names[turn % len(names) :] + names[: turn % len(names)]:
-            start = time.perf_counter()
+            start = time.process_time()
             variants[name](index)
-            times[name].append(time.perf_counter() - start)
+            times[name].append(time.process_time() - start)
     return times
 
 
@@ -242,17 +244,19 @@ def main(argv: list[str] | None = None) -> int:
         differences[name] = parity(datasets, sorted(set(indices))[:6])
 
     print()
+    print("median CPU ms per item (one worker process on one core):")
     print(
-        "| case | reference ms | reader ms | worker ms (--preprocess device) | decode ms | reader / decode "
-        "| worker / decode | reference / reader | reader items/s | workers for 100 / 300 items/s |"
+        "| case | reference | reader | worker (--preprocess device) | decode | reader / decode "
+        "| worker / decode | reference / decode | reference / reader | reader items/s | workers for 100 / 300 items/s |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, medians, to_decode, times in rows:
         rate = 1.0 / medians["reader"]
         print(
             f"| {name} | {medians['reference'] * 1e3:.1f} | {medians['reader'] * 1e3:.1f} | "
             f"{medians['worker'] * 1e3:.1f} | {medians['decode'] * 1e3:.1f} | {to_decode['reader']:.2f} | "
-            f"{to_decode['worker']:.2f} | {_ratio(times, 'reference', 'reader'):.2f}x | {rate:.0f} | "
+            f"{to_decode['worker']:.2f} | {to_decode['reference']:.2f} | {_ratio(times, 'reference', 'reader'):.2f}x | "
+            f"{rate:.0f} | "
             f"{math.ceil(100 / rate)} / {math.ceil(300 / rate)} |"
         )
     print()

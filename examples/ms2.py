@@ -101,7 +101,7 @@ CONTRAST_RANGE = (0.5, 1.5)
 
 # "worker": items are network-ready; "device": items hold resampled raw images for preprocess_batch.
 PREPROCESS_CHOICES = ("worker", "device")
-_LUMA_BGR = np.array([[0.0722, 0.7152, 0.2126]], dtype=np.float32) / 255.0  # Eq. 8's weights, OpenCV channel order
+_LUMA = (0.2126, 0.7152, 0.0722)  # Eq. 8's weights of R, G, B
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_COLOR_TYPES = {0: "greyscale", 2: "RGB", 3: "palette", 4: "greyscale+alpha", 6: "RGBA"}
@@ -714,7 +714,8 @@ class MS2Dataset(Dataset):
                 bgr = self._load(paths[key], "rgb", sizes["rgb"], seq)
                 item.update(self._rgb(bgr, draw, key, device))
         depth = self._load(paths["depth"], "depth", sizes["thermal"], seq)
-        item["depth"] = torch.from_numpy(_nearest(depth, draw, self.img_size).astype(np.float32) / DEPTH_SCALE)[None]
+        metres = np.multiply(_nearest(depth, draw, self.img_size), np.float32(1.0 / DEPTH_SCALE), dtype=np.float32)
+        item["depth"] = torch.from_numpy(metres)[None]  # / 256 is exact in float32: a power of two
         baseline, fx_raw = self.calib[seq]
         # fx of the returned pixels: scaled by the resize and the zoom (the grid is the zoomed image).
         item["baseline"] = torch.tensor(baseline, dtype=torch.float32)
@@ -755,16 +756,19 @@ class MS2Dataset(Dataset):
         image = torch.from_numpy(bgr).permute(2, 0, 1)[None]  # a channels-last view: torch's fast uint8 path
         if tuple(image.shape[-2:]) != draw.grid:
             image = F.interpolate(image, size=draw.grid, mode="bilinear", align_corners=False, antialias=True)
-        hwc = _crop(image[0].permute(1, 2, 0).numpy(), draw, self.img_size)
+        chw = _crop(image[0].numpy(), draw, self.img_size)  # (3, H, W) in OpenCV's B, G, R order (a view)
         if device:
-            return {key: torch.from_numpy(np.ascontiguousarray(hwc[..., ::-1].transpose(2, 0, 1)))}
-        values = hwc.astype(np.float32)
-        mean, std = cv2.meanStdDev(cv2.transform(values, _LUMA_BGR))
-        confidence = (float(mean[0, 0]) + float(std[0, 0]) / 0.5) / 2  # Eq. 11, contrast_norm="max"
+            return {key: torch.from_numpy(np.ascontiguousarray(chw[::-1]))}
         out = np.empty((3, *self.img_size), dtype=np.float32)
-        for channel in range(3):  # (v / 255 - mean) / std as one multiply-add; OpenCV's channels are B, G, R
-            np.multiply(values[..., 2 - channel], np.float32(1.0 / (255.0 * IMAGENET_STD[channel])), out=out[channel])
-            out[channel] -= np.float32(IMAGENET_MEAN[channel] / IMAGENET_STD[channel])
+        luminance = np.zeros(self.img_size, dtype=np.float32)
+        for channel in range(3):  # (v / 255 - mean) / std as one multiply-add, and Eq. 8's luminance on the way
+            plane = out[channel]
+            np.multiply(chw[2 - channel], np.float32(1.0 / 255.0), out=plane, dtype=np.float32)
+            luminance += plane * np.float32(_LUMA[channel])
+            plane *= np.float32(1.0 / IMAGENET_STD[channel])
+            plane -= np.float32(IMAGENET_MEAN[channel] / IMAGENET_STD[channel])
+        mean, std = cv2.meanStdDev(luminance)  # float64 sums; the population std, as luminance_confidence
+        confidence = (float(mean[0, 0]) + float(std[0, 0]) / 0.5) / 2  # Eq. 11, contrast_norm="max"
         suffix = key.removeprefix("rgb")
         return {key: torch.from_numpy(out), "confidence" + suffix: torch.tensor(confidence, dtype=torch.float32)}
 
@@ -789,16 +793,17 @@ def _resize_linear(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 
 def _crop(image: np.ndarray, draw: _Draw, size: tuple[int, int]) -> np.ndarray:
-    """The ``size`` window of a ``draw.grid`` image (a view). A flip of the grid image followed by the crop at
-    ``left`` is the mirrored crop at ``grid_w - left - W``, flipped: the resize commutes with the flip."""
+    """The ``size`` window of a ``draw.grid`` image, in its last two axes (a view). A flip of the grid image
+    followed by the crop at ``left`` is the mirrored crop at ``grid_w - left - W``, flipped: the resize commutes
+    with the flip."""
     H, W = size
-    if image.shape[:2] == size:
-        return image[:, ::-1] if draw.flip else image
+    if image.shape[-2:] == size:
+        return image[..., ::-1] if draw.flip else image
     rows = slice(draw.top, draw.top + H)
     if draw.flip:
         start = draw.grid[1] - draw.left - W
-        return image[rows, start : start + W][:, ::-1]
-    return image[rows, draw.left : draw.left + W]
+        return image[..., rows, start : start + W][..., ::-1]
+    return image[..., rows, draw.left : draw.left + W]
 
 
 def _nearest(depth: np.ndarray, draw: _Draw, size: tuple[int, int]) -> np.ndarray:
@@ -806,9 +811,11 @@ def _nearest(depth: np.ndarray, draw: _Draw, size: tuple[int, int]) -> np.ndarra
     window of the grid, by index arrays: only the kept pixels are gathered, and values are only ever copied. A flip
     mirrors the input first, as the previous reader did (mirroring the output instead differs at exact ties)."""
     H, W = size
+    height, width = depth.shape
+    if depth.shape == size == draw.grid and not draw.flip:
+        return depth
     rows = np.arange(draw.top, draw.top + H)
     cols = np.arange(draw.left, draw.left + W)
-    height, width = depth.shape
     src_rows = np.minimum(((rows + 0.5) * (height / draw.grid[0])).astype(np.int64), height - 1)
     src_cols = np.minimum(((cols + 0.5) * (width / draw.grid[1])).astype(np.int64), width - 1)
     if draw.flip:
