@@ -736,6 +736,8 @@ class MS2Dataset(Dataset):
         return array
 
     def _thermal(self, raw: np.ndarray, draw: _Draw, device: bool) -> Tensor:
+        if not (device or self.augment) and raw.shape == self.img_size:  # the counts themselves: integers
+            return torch.from_numpy(_normalize_counts_np(raw))[None].expand(3, -1, -1)
         # Shift by the (integer) minimum before float32: exact, and it keeps the float32 resolution of the counts
         # (the percentile min-max that follows is shift invariant; the augmentation's clip is shifted with it).
         offset = 0.0 if device else float(raw.min())
@@ -866,3 +868,25 @@ def _normalize_thermal_np(x: np.ndarray) -> np.ndarray:
     out *= np.float32(1.0 / (THERMAL_STD * (high - low)))
     out -= np.float32(THERMAL_MEAN / THERMAL_STD)
     return out
+
+
+def _normalize_counts_np(raw: np.ndarray) -> np.ndarray:
+    """``_normalize_thermal_np`` of integer counts (an image not resampled), exactly, by a histogram and a lookup
+    table: the order statistics come from the cumulative counts, and the normalized value of every count in
+    ``[0, max]`` is computed once, in float64, then gathered (one pass over the image instead of five)."""
+    cumulative = np.cumsum(np.bincount(raw.reshape(-1)))
+    n = raw.size
+
+    def order_statistic(rank: int) -> float:
+        return float(np.searchsorted(cumulative, rank, side="right"))
+
+    bounds = []
+    for p in (0.01 * (n - 1), 0.99 * (n - 1)):
+        a, b = order_statistic(int(p)), order_statistic(min(int(p) + 1, n - 1))
+        bounds.append(a + (b - a) * (p - int(p)))
+    low, high = bounds
+    if not high > low:
+        return np.full(raw.shape, -THERMAL_MEAN / THERMAL_STD, dtype=np.float32)
+    counts = np.arange(cumulative.size, dtype=np.float64)
+    table = ((np.clip(counts, low, high) - low) / (high - low) - THERMAL_MEAN) / THERMAL_STD
+    return table.astype(np.float32).take(raw)

@@ -708,13 +708,18 @@ def test_augmented_reader_keeps_the_previous_draws(tmp_path: Path) -> None:
                 assert (_grey_levels(new["rgb"]) - _grey_levels(old["rgb"])).abs().mean() < 40
 
 
-@pytest.mark.parametrize(("stereo", "augment"), [(False, False), (False, True), (True, True)])
-def test_device_preprocessing_equals_the_worker_side(tree: Tree, stereo: bool, augment: bool) -> None:
-    options = dict(img_size=(10, 16), stereo=stereo, augment=augment, seed=2)
+@pytest.mark.parametrize(
+    ("stereo", "augment", "img_size"),
+    [(False, False, (10, 16)), (False, False, RAW_SIZE), (False, True, (10, 16)), (True, True, (10, 16))],
+)
+def test_device_preprocessing_equals_the_worker_side(
+    tree: Tree, stereo: bool, augment: bool, img_size: tuple[int, int]
+) -> None:
+    options = dict(img_size=img_size, stereo=stereo, augment=augment, seed=2)
     worker = MS2Dataset(tree.root, "train", **options)
     device = MS2Dataset(tree.root, "train", preprocess="device", **options)
     raw = torch.utils.data.default_collate([device[i] for i in range(4)])
-    assert raw["thermal"].shape == (4, 1, 10, 16) and raw["thermal"].dtype == torch.float32
+    assert raw["thermal"].shape == (4, 1, *img_size) and raw["thermal"].dtype == torch.float32
     assert raw["rgb"].dtype == torch.uint8 and "confidence" not in raw
     batch = ms2.preprocess_batch(raw)  # the training device here is the CPU
     expected = torch.utils.data.default_collate([worker[i] for i in range(4)])
@@ -747,6 +752,13 @@ def test_thermal_normalization_equals_numpy_percentiles(shape: tuple[int, int]) 
     unit = (clipped - clipped.min()) / span if span > 0 else np.zeros_like(x)
     expected = (unit - 0.45) / 0.225
     np.testing.assert_allclose(ms2._normalize_thermal_np(raw), expected, atol=1e-5)
+    counts = np.round(raw).astype(np.uint16)  # integer counts (an image at the PNG size): the lookup-table path
+    c = counts.astype(np.float64)
+    low_c, high_c = np.percentile(c, [1, 99])
+    clipped_c = np.clip(c, low_c, high_c)
+    span_c = clipped_c.max() - clipped_c.min()
+    unit_c = (clipped_c - clipped_c.min()) / span_c if span_c > 0 else np.zeros_like(c)
+    np.testing.assert_allclose(ms2._normalize_counts_np(counts), (unit_c - 0.45) / 0.225, atol=1e-6)
     batch = ms2.normalize_thermal_batch(torch.from_numpy(np.stack([raw, raw[::-1].copy()]))[:, None])
     np.testing.assert_allclose(batch[0, 0].numpy(), expected, atol=1e-5)
     assert batch.shape == (2, 3, *shape)
