@@ -597,7 +597,7 @@ def make_dataset(args: argparse.Namespace, root: Path, split: str, *, train: boo
         with_rgb=with_rgb,
         augment=train,
         seed=args.seed,
-        preprocess=args.preprocess,
+        preprocess=getattr(args, "preprocess", "worker"),  # a Namespace built without the flag: the default
     )
 
 
