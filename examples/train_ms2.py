@@ -57,7 +57,7 @@ _EXAMPLES = str(Path(__file__).resolve().parent)
 if _EXAMPLES not in sys.path:  # the sibling example modules, when run as a script or imported from the tests
     sys.path.insert(0, _EXAMPLES)
 
-from ms2 import MS2Dataset  # noqa: E402
+from ms2 import IMAGENET_MEAN, IMAGENET_STD, MS2Dataset  # noqa: E402
 from mscrf import (  # noqa: E402
     MATCHING_FEATURES,
     MSCRFConfig,
@@ -781,6 +781,7 @@ def evaluate(
     disp_acc = MetricAccumulator("disparity", max_disp=METRIC_MAX_DISP) if stereo else None
     base_acc = MetricAccumulator("depth", median_scaling=bool(args.median_scaling))
     saved = 0
+    rgb_source = VisualRGB(loader.dataset) if vis_prefix is not None and rt.main and args.num_vis > 0 else None
     for batch in _progress(loader, rt, desc):
         batch = to_device(batch, rt.device)
         gt = batch["depth"]
@@ -797,7 +798,14 @@ def evaluate(
             base_acc.update(torch.full_like(gt, float(baseline_depth)), gt)
         if vis_prefix is not None and rt.main and saved < args.num_vis:
             for i in range(min(args.num_vis - saved, pred.shape[0])):
-                save_visual(vis_prefix.with_name(f"{vis_prefix.name}_{saved:02d}.png"), batch, pred, i)
+                save_visual(
+                    vis_prefix.with_name(f"{vis_prefix.name}_{saved:02d}.png"),
+                    batch,
+                    pred,
+                    i,
+                    split=desc,
+                    rgb_source=rgb_source,
+                )
                 saved += 1
     metrics = depth_acc.sync().compute()
     if disp_acc is not None:
@@ -867,41 +875,91 @@ def format_table(results: Mapping[str, Mapping[str, float]], title: str) -> str:
     return "\n".join(lines)
 
 
-def save_visual(path: Path, batch: Mapping[str, Any], pred: Tensor, index: int) -> None:
-    """Thermal input | prediction | ground truth side by side (depth as inverse depth, one colour scale)."""
-    from PIL import Image
+def save_visual(
+    path: Path,
+    batch: Mapping[str, Any],
+    pred: Tensor,
+    index: int,
+    *,
+    split: str = "",
+    rgb_source: VisualRGB | None = None,
+) -> dict[str, Any]:
+    """The picture of image ``index`` of a batch: 2 x 3 panels (``figures.evaluation_figure``), the RGB image with
+    its luminance confidence, the thermal input, prediction and ground truth with one colour bar in metres, the
+    AbsRel error map and predicted against true depth; the title names the split, the frame and its AbsRel.
 
-    thermal = batch["thermal"][index, 0].float().cpu()
-    thermal = (thermal - thermal.min()) / (thermal.max() - thermal.min()).clamp_min(1e-6)
-    gt = batch["depth"][index, 0].float().cpu()
-    p = pred[index, 0].float().cpu()
-    valid = gt > 1e-3
-    inv_gt = torch.where(valid, 1.0 / gt.clamp_min(1e-3), torch.zeros_like(gt))
-    inv_p = 1.0 / p.clamp_min(1e-3)
-    top = float(inv_gt[valid].max()) if bool(valid.any()) else float(inv_p.max())
-    bottom = float(inv_gt[valid].min()) if bool(valid.any()) else float(inv_p.min())
-    span = max(top - bottom, 1e-6)
+    The RGB image comes from the batch when it has one (``rgb``, ``confidence``), else from ``rgb_source``.
+    Returns ``evaluation_figure``'s dict (``abs_rel``, ``panels``, ``path``).
+    """
+    from figures import evaluation_figure
 
-    def colour(x: Tensor, mask: Tensor | None = None) -> np.ndarray:
-        rgb = _colormap(((x - bottom) / span).clamp(0, 1).numpy())
-        if mask is not None:
-            rgb[~mask.numpy()] = 0
-        return rgb
+    seq, frame = _batch_value(batch, "seq", index), _batch_value(batch, "frame", index)
+    rgb, confidence = None, None
+    if "rgb" in batch:
+        mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
+        std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+        rgb = ((batch["rgb"][index].float().cpu() * std + mean) * 255).permute(1, 2, 0).numpy()
+        if "confidence" in batch:
+            confidence = float(batch["confidence"][index])
+    elif rgb_source is not None and seq is not None and frame is not None:
+        rgb, confidence = rgb_source(seq, frame)
+    return evaluation_figure(
+        path,
+        thermal=batch["thermal"][index, 0].float().cpu().numpy(),
+        pred=pred[index, 0].float().cpu().numpy(),
+        gt=batch["depth"][index, 0].float().cpu().numpy(),
+        rgb=rgb,
+        confidence=confidence,
+        split=split or "eval",
+        frame=f"{seq}/{frame}" if seq is not None else str(frame),
+    )
 
-    grey = (thermal.numpy()[..., None].repeat(3, axis=-1) * 255).astype(np.uint8)
-    image = np.concatenate([grey, colour(inv_p), colour(inv_gt, valid)], axis=1)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(image).save(path)
+
+def _batch_value(batch: Mapping[str, Any], key: str, index: int) -> Any:
+    value = batch.get(key)
+    return value[index] if isinstance(value, (list, tuple)) else value
 
 
-def _colormap(x: np.ndarray) -> np.ndarray:
-    """(H, W) in [0, 1] -> (H, W, 3) uint8 with matplotlib's magma, or grey without matplotlib."""
-    try:
-        from matplotlib import colormaps
+class VisualRGB:
+    """The RGB image (0..255, ``(H, W, 3)``) and luminance confidence of a frame, for the pictures only.
 
-        return (colormaps["magma"](x)[..., :3] * 255).astype(np.uint8)
-    except ImportError:
-        return (x[..., None].repeat(3, axis=-1) * 255).astype(np.uint8)
+    Evaluation reads no RGB; the few pictured frames are read again, with RGB, through an ``MS2Dataset`` twin of
+    the evaluated one, so the image and the confidence are exactly what training computes. Without RGB files (or
+    for another dataset) the picture says "no RGB image".
+    """
+
+    def __init__(self, dataset: Dataset) -> None:
+        self.dataset = dataset
+        self.twin: MS2Dataset | None = None
+        self.index: dict[tuple[str, str], int] = {}
+        self.available = isinstance(dataset, MS2Dataset)
+
+    def __call__(self, seq: str, frame: str) -> tuple[np.ndarray | None, float | None]:
+        if not self.available:
+            return None, None
+        if self.twin is None:
+            ds = self.dataset
+            try:
+                self.twin = MS2Dataset(
+                    ds.root,
+                    ds.split,
+                    img_size=ds.img_size,
+                    depth_folder=ds.depth_folder,
+                    with_rgb=True,
+                    sample_step=ds.sample_step,
+                    max_thermal=ds.max_thermal,
+                )
+            except FileNotFoundError:  # a dataset without RGB images: pictures without the RGB panel
+                self.available = False
+                return None, None
+            self.index = {sample: i for i, sample in enumerate(self.twin.samples)}
+        if (seq, frame) not in self.index:
+            return None, None
+        item = self.twin[self.index[(seq, frame)]]
+        mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
+        std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+        rgb = ((item["rgb"] * std + mean) * 255).clamp(0, 255).permute(1, 2, 0).numpy()
+        return rgb, float(item["confidence"])
 
 
 # ======================================================================================================================
