@@ -136,9 +136,10 @@ def _read_image(path: Path) -> tuple[np.ndarray, int]:
         try:
             return read_png(path, "thermal").astype(np.float64), 16
         except ValueError as error:
-            # read_png's check says what it found; an 8-bit greyscale PNG is the one case --input-bits 8 accepts.
+            # read_png's message names the path and what it found; an 8-bit greyscale PNG is the one other kind
+            # accepted (with --input-bits 8), read below.
             if "8-bit greyscale" not in str(error):
-                raise ValueError(f"thermal image {path}: {error}") from error
+                raise
     try:
         with Image.open(path) as image:
             image.load()

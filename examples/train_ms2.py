@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import dataclasses
 import json
 import math
@@ -267,7 +268,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--profile",
         action="store_true",
         default=None,
-        help="print parameters (M), FLOPs and ms per image of the thermal model (paper Table 6) and exit",
+        help="print parameters (M), FLOPs and ms per image of the thermal model (paper Table 6) and exit; also the "
+        "ms per image of the model exported to ONNX (onnxruntime, CPU) next to eager PyTorch on the CPU",
+    )
+    g.add_argument(
+        "--no-onnx", action="store_true", default=None, help="--profile: skip the ONNX export and its CPU timing"
     )
     g.add_argument("--num-vis", type=int, default=None, help="PNGs saved per evaluated split [4]")
     return p
@@ -293,6 +298,7 @@ _PLAIN_DEFAULTS: dict[str, Any] = {
     "median_scaling": False,
     "eval_only": False,
     "profile": False,
+    "no_onnx": False,
 }
 
 
@@ -1135,15 +1141,37 @@ def _profile(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | No
     if rt.main:
         result = profile_thermal_model(model, args.img_size, rt.device)
         h, w = args.img_size
-        rt.print(
-            f"thermal {args.mode} model ({model.config.encoder}, {h}x{w}, batch 1, {rt.device.type}):\n"
-            f"  model size   {result['params_m']:.2f} M parameters (encoder {result['encoder_params_m']:.2f} M)\n"
+        lines = [
+            f"thermal {args.mode} model ({model.config.encoder}, {h}x{w}, batch 1, {rt.device.type}):",
+            f"  model size   {result['params_m']:.2f} M parameters (encoder {result['encoder_params_m']:.2f} M)",
             f"  FLOPs        {result['flops_g']:.2f} G ({result['flops_g'] / 1e3:.4f} T; "
-            f"{result['macs_g']:.2f} G multiply-adds, fvcore's count)\n"
-            f"  inference    {result['ms_per_image']:.2f} ms per image"
-        )
+            f"{result['macs_g']:.2f} G multiply-adds, fvcore's count)",
+            f"  inference    {result['ms_per_image']:.2f} ms per image",
+        ]
+        lines.append(_profile_onnx(model, args, result))
+        rt.print("\n".join(lines))
         (Path(args.output_dir) / "profile.json").write_text(json.dumps(result, indent=1))
     return 0
+
+
+def _profile_onnx(model: nn.Module, args: argparse.Namespace, result: dict[str, Any]) -> str:
+    """The ONNX line of --profile (and its keys in ``result``): onnxruntime against eager PyTorch, both on the CPU."""
+    if args.no_onnx:
+        return "  ONNX         skipped (--no-onnx)"
+    try:
+        import onnx  # noqa: F401
+        import onnxruntime  # noqa: F401
+    except ImportError as error:
+        return f'  ONNX         skipped: {error.name} is not installed (pip install -e ".[export]")'
+    from export import onnx_cpu_timing
+
+    timing = onnx_cpu_timing(copy.deepcopy(model).cpu(), args.img_size)
+    result.update(timing)
+    onnx_ms, eager_ms = timing["onnx_cpu_ms_per_image"], timing["eager_cpu_ms_per_image"]
+    return (
+        f"  ONNX (CPU)   {onnx_ms:.2f} ms per image with onnxruntime vs {eager_ms:.2f} ms eager PyTorch on the CPU "
+        f"({eager_ms / onnx_ms:.2f}x; {int(timing['threads'])} thread(s), batch 1, median of interleaved runs)"
+    )
 
 
 def _eval_only(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any], root: Path) -> int:

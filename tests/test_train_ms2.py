@@ -348,6 +348,7 @@ def test_profile_counts_params_flops_and_time(tmp_path: Path) -> None:
     from torch.utils.flop_counter import FlopCounterMode
 
     flags = ["--profile", "--preset", "tiny", "--backbone", "vit_small_patch16_dinov3", "--output-dir", str(tmp_path)]
+    flags.append("--no-onnx")  # the ONNX export and its timing: tests/test_export.py
     stdout = run([*flags, "--img-size", "32", "64"])
     assert "M parameters" in stdout and "FLOPs" in stdout and "ms per image" in stdout
     got = json.loads((tmp_path / "profile.json").read_text())
