@@ -161,11 +161,25 @@ def _save(fig, path: str | os.PathLike[str], abs_rel: float | None, **extra: Any
     return {"abs_rel": abs_rel, "panels": panels, "path": path, **extra}
 
 
+def _fixed_layout(fig, rows: int) -> None:
+    """Margins in inches turned into figure fractions: room for the titles, the scatter's labels and the colour
+    bars. A fixed layout, because matplotlib's constrained layout took two thirds of the time of a figure."""
+    width, height = fig.get_size_inches()
+    fig.subplots_adjust(
+        left=0.55 / width,
+        right=1 - 0.9 / width,  # the last colour bar and its label
+        top=1 - 0.55 / height,
+        bottom=(0.5 if rows > 1 else 0.1) / height,
+        wspace=0.3,
+        hspace=0.35 if rows > 1 else 0.0,
+    )
+
+
 def _figsize(height: int, width: int, rows: int, cols: int, min_panel_width: float = 4.0) -> tuple[float, float]:
     """Inches for ``rows x cols`` panels of the image's aspect, each at least ``min_panel_width`` wide."""
     panel_w = max(min_panel_width, width / 100)
     panel_h = panel_w * height / width
-    return cols * panel_w + 1.2, rows * (panel_h + 0.45) + 0.6
+    return cols * panel_w + 1.8, rows * (panel_h + 0.45) + 0.6
 
 
 def evaluation_figure(
@@ -203,7 +217,8 @@ def evaluation_figure(
     abs_rel = float(np.nanmean(error)) if np.isfinite(error).any() else float("nan")
     confidence_text = None
     height, width = gt.shape
-    fig, axes = plt.subplots(2, 3, figsize=_figsize(height, width, 2, 3), dpi=dpi, layout="constrained")
+    fig, axes = plt.subplots(2, 3, figsize=_figsize(height, width, 2, 3), dpi=dpi)
+    _fixed_layout(fig, rows=2)
     if rgb is not None:
         rgb = np.asarray(rgb.detach().cpu() if hasattr(rgb, "detach") else rgb, dtype=np.float64)
         if rgb.ndim != 3 or rgb.shape[-1] != 3:
@@ -279,7 +294,8 @@ def prediction_figure(
             raise ValueError(f"the ground truth has shape {gt.shape}, the prediction {depth.shape}")
     cols = 2 if gt is None else 4
     height, width = depth.shape
-    fig, axes = plt.subplots(1, cols, figsize=_figsize(height, width, 1, cols), dpi=dpi, layout="constrained")
+    fig, axes = plt.subplots(1, cols, figsize=_figsize(height, width, 1, cols), dpi=dpi)
+    _fixed_layout(fig, rows=1)
     _grey_panel(axes[0], thermal, "thermal input")
     norm = _depth_norm(*depth_range(depth, gt))
     image = _depth_panel(axes[1], depth, norm, "predicted depth")
