@@ -29,6 +29,8 @@ import argparse
 import contextlib
 import copy
 import dataclasses
+import functools
+import importlib.util
 import json
 import math
 import os
@@ -787,6 +789,8 @@ def evaluate(
     disp_acc = MetricAccumulator("disparity", max_disp=METRIC_MAX_DISP) if stereo else None
     base_acc = MetricAccumulator("depth", median_scaling=bool(args.median_scaling))
     saved = 0
+    if vis_prefix is not None and rt.main and args.num_vis > 0 and not _can_draw():
+        vis_prefix = None  # pictures need matplotlib (the examples extra); _can_draw said so once
     rgb_source = VisualRGB(loader.dataset) if vis_prefix is not None and rt.main and args.num_vis > 0 else None
     for batch in _progress(loader, rt, desc):
         batch = to_device(batch, rt.device)
@@ -919,6 +923,15 @@ def save_visual(
         split=split or "eval",
         frame=f"{seq}/{frame}" if seq is not None else str(frame),
     )
+
+
+@functools.cache
+def _can_draw() -> bool:
+    """Whether matplotlib is installed; without it, one warning and no pictures (training runs on)."""
+    if importlib.util.find_spec("matplotlib") is not None:
+        return True
+    print('WARNING: matplotlib is not installed: no vis/*.png pictures (pip install -e ".[examples]")', flush=True)
+    return False
 
 
 def _batch_value(batch: Mapping[str, Any], key: str, index: int) -> Any:

@@ -295,3 +295,20 @@ def test_save_visual_reads_the_rgb_and_confidence_of_training(tree: Path, tmp_pa
     want_abs_rel = np.nanmean(abs_rel_map(pred[1, 0].numpy(), gt))
     assert float(info["title"].rsplit(" ", 1)[1]) == pytest.approx(want_abs_rel, abs=5e-4)
     assert len(info["panels"]) == 6 and Path(info["path"]).is_file()
+
+
+def test_pictures_are_skipped_with_a_warning_without_matplotlib(monkeypatch, capsys):
+    train_ms2._can_draw.cache_clear()
+    real = train_ms2.importlib.util.find_spec
+
+    def find_spec(name: str):
+        return None if name == "matplotlib" else real(name)
+
+    monkeypatch.setattr(train_ms2.importlib.util, "find_spec", find_spec)
+    try:
+        assert train_ms2._can_draw() is False and train_ms2._can_draw() is False
+        assert capsys.readouterr().out.count("matplotlib is not installed") == 1  # said once
+    finally:
+        train_ms2._can_draw.cache_clear()
+    monkeypatch.undo()
+    assert train_ms2._can_draw() is True
