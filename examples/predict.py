@@ -132,21 +132,21 @@ def _read_image(path: Path) -> tuple[np.ndarray, int]:
     """(array, 8 or 16) of a greyscale PNG or TIFF; colour images are refused."""
     from PIL import Image
 
+    png_error = None
     if path.suffix.lower() == ".png":
         try:
             return read_png(path, "thermal").astype(np.float64), 16
-        except ValueError as error:
-            # read_png's message names the path and what it found; an 8-bit greyscale PNG is the one other kind
-            # accepted (with --input-bits 8), read below.
-            if "8-bit greyscale" not in str(error):
-                raise
+        except ValueError as error:  # not a 16-bit greyscale PNG; an 8-bit greyscale one is read below
+            png_error = error
     try:
         with Image.open(path) as image:
             image.load()
             mode = image.mode
             array = np.array(image)
     except (OSError, SyntaxError, ValueError) as error:
-        raise ValueError(f"cannot read thermal image {path}: {error}") from error
+        raise (png_error or ValueError(f"cannot read thermal image {path}: {error}")) from error
+    if png_error is not None and mode != "L":
+        raise png_error  # read_png's message names the path, what it expected and what it found
     if array.ndim != 2:
         raise ValueError(f"thermal image {path} must be greyscale (one channel), got mode {mode} {array.shape}")
     if array.dtype == np.uint8 or mode in ("L", "P", "1"):
