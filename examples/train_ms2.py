@@ -27,7 +27,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import dataclasses
+import functools
+import importlib.util
 import json
 import math
 import os
@@ -58,7 +61,7 @@ if _EXAMPLES not in sys.path:  # the sibling example modules, when run as a scri
     sys.path.insert(0, _EXAMPLES)
 
 import ms2  # noqa: E402
-from ms2 import MS2Dataset  # noqa: E402
+from ms2 import IMAGENET_MEAN, IMAGENET_STD, MS2Dataset  # noqa: E402
 from mscrf import (  # noqa: E402
     MATCHING_FEATURES,
     EncoderLoadReport,
@@ -301,7 +304,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--profile",
         action="store_true",
         default=None,
-        help="print parameters (M), FLOPs and ms per image of the thermal model (paper Table 6) and exit",
+        help="print parameters (M), FLOPs and ms per image of the thermal model (paper Table 6) and exit; also the "
+        "ms per image of the model exported to ONNX (onnxruntime, CPU) next to eager PyTorch on the CPU",
+    )
+    g.add_argument(
+        "--no-onnx", action="store_true", default=None, help="--profile: skip the ONNX export and its CPU timing"
     )
     g.add_argument("--num-vis", type=int, default=None, help="PNGs saved per evaluated split [4]")
     return p
@@ -328,6 +335,7 @@ _PLAIN_DEFAULTS: dict[str, Any] = {
     "median_scaling": False,
     "eval_only": False,
     "profile": False,
+    "no_onnx": False,
 }
 
 
@@ -851,6 +859,9 @@ def evaluate(
     disp_acc = MetricAccumulator("disparity", max_disp=METRIC_MAX_DISP) if stereo else None
     base_acc = MetricAccumulator("depth", median_scaling=bool(args.median_scaling))
     saved = 0
+    if vis_prefix is not None and rt.main and args.num_vis > 0 and not _can_draw():
+        vis_prefix = None  # pictures need matplotlib (the examples extra); _can_draw said so once
+    rgb_source = VisualRGB(loader.dataset) if vis_prefix is not None and rt.main and args.num_vis > 0 else None
     for batch in _progress(loader, rt, desc):
         batch = device_batch(batch, args, rt.device)
         gt = batch["depth"]
@@ -867,7 +878,14 @@ def evaluate(
             base_acc.update(torch.full_like(gt, float(baseline_depth)), gt)
         if vis_prefix is not None and rt.main and saved < args.num_vis:
             for i in range(min(args.num_vis - saved, pred.shape[0])):
-                save_visual(vis_prefix.with_name(f"{vis_prefix.name}_{saved:02d}.png"), batch, pred, i)
+                save_visual(
+                    vis_prefix.with_name(f"{vis_prefix.name}_{saved:02d}.png"),
+                    batch,
+                    pred,
+                    i,
+                    split=desc,
+                    rgb_source=rgb_source,
+                )
                 saved += 1
     metrics = depth_acc.sync().compute()
     if disp_acc is not None:
@@ -937,41 +955,100 @@ def format_table(results: Mapping[str, Mapping[str, float]], title: str) -> str:
     return "\n".join(lines)
 
 
-def save_visual(path: Path, batch: Mapping[str, Any], pred: Tensor, index: int) -> None:
-    """Thermal input | prediction | ground truth side by side (depth as inverse depth, one colour scale)."""
-    from PIL import Image
+def save_visual(
+    path: Path,
+    batch: Mapping[str, Any],
+    pred: Tensor,
+    index: int,
+    *,
+    split: str = "",
+    rgb_source: VisualRGB | None = None,
+) -> dict[str, Any]:
+    """The picture of image ``index`` of a batch: 2 x 3 panels (``figures.evaluation_figure``), the RGB image with
+    its luminance confidence, the thermal input, prediction and ground truth with one colour bar in metres, the
+    AbsRel error map and predicted against true depth; the title names the split, the frame and its AbsRel.
 
-    thermal = batch["thermal"][index, 0].float().cpu()
-    thermal = (thermal - thermal.min()) / (thermal.max() - thermal.min()).clamp_min(1e-6)
-    gt = batch["depth"][index, 0].float().cpu()
-    p = pred[index, 0].float().cpu()
-    valid = gt > 1e-3
-    inv_gt = torch.where(valid, 1.0 / gt.clamp_min(1e-3), torch.zeros_like(gt))
-    inv_p = 1.0 / p.clamp_min(1e-3)
-    top = float(inv_gt[valid].max()) if bool(valid.any()) else float(inv_p.max())
-    bottom = float(inv_gt[valid].min()) if bool(valid.any()) else float(inv_p.min())
-    span = max(top - bottom, 1e-6)
+    The RGB image comes from the batch when it has one (``rgb``, ``confidence``), else from ``rgb_source``.
+    Returns ``evaluation_figure``'s dict (``abs_rel``, ``panels``, ``path``).
+    """
+    from figures import evaluation_figure
 
-    def colour(x: Tensor, mask: Tensor | None = None) -> np.ndarray:
-        rgb = _colormap(((x - bottom) / span).clamp(0, 1).numpy())
-        if mask is not None:
-            rgb[~mask.numpy()] = 0
-        return rgb
+    seq, frame = _batch_value(batch, "seq", index), _batch_value(batch, "frame", index)
+    rgb, confidence = None, None
+    if "rgb" in batch:
+        mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
+        std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+        rgb = ((batch["rgb"][index].float().cpu() * std + mean) * 255).permute(1, 2, 0).numpy()
+        if "confidence" in batch:
+            confidence = float(batch["confidence"][index])
+    elif rgb_source is not None and seq is not None and frame is not None:
+        rgb, confidence = rgb_source(seq, frame)
+    return evaluation_figure(
+        path,
+        thermal=batch["thermal"][index, 0].float().cpu().numpy(),
+        pred=pred[index, 0].float().cpu().numpy(),
+        gt=batch["depth"][index, 0].float().cpu().numpy(),
+        rgb=rgb,
+        confidence=confidence,
+        split=split or "eval",
+        frame=f"{seq}/{frame}" if seq is not None else str(frame),
+    )
 
-    grey = (thermal.numpy()[..., None].repeat(3, axis=-1) * 255).astype(np.uint8)
-    image = np.concatenate([grey, colour(inv_p), colour(inv_gt, valid)], axis=1)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(image).save(path)
+
+@functools.cache
+def _can_draw() -> bool:
+    """Whether matplotlib is installed; without it, one warning and no pictures (training runs on)."""
+    if importlib.util.find_spec("matplotlib") is not None:
+        return True
+    print('WARNING: matplotlib is not installed: no vis/*.png pictures (pip install -e ".[examples]")', flush=True)
+    return False
 
 
-def _colormap(x: np.ndarray) -> np.ndarray:
-    """(H, W) in [0, 1] -> (H, W, 3) uint8 with matplotlib's magma, or grey without matplotlib."""
-    try:
-        from matplotlib import colormaps
+def _batch_value(batch: Mapping[str, Any], key: str, index: int) -> Any:
+    value = batch.get(key)
+    return value[index] if isinstance(value, (list, tuple)) else value
 
-        return (colormaps["magma"](x)[..., :3] * 255).astype(np.uint8)
-    except ImportError:
-        return (x[..., None].repeat(3, axis=-1) * 255).astype(np.uint8)
+
+class VisualRGB:
+    """The RGB image (0..255, ``(H, W, 3)``) and luminance confidence of a frame, for the pictures only.
+
+    Evaluation reads no RGB; the few pictured frames are read again, with RGB, through an ``MS2Dataset`` twin of
+    the evaluated one, so the image and the confidence are exactly what training computes. Without RGB files (or
+    for another dataset) the picture says "no RGB image".
+    """
+
+    def __init__(self, dataset: Dataset) -> None:
+        self.dataset = dataset
+        self.twin: MS2Dataset | None = None
+        self.index: dict[tuple[str, str], int] = {}
+        self.available = isinstance(dataset, MS2Dataset)
+
+    def __call__(self, seq: str, frame: str) -> tuple[np.ndarray | None, float | None]:
+        if not self.available:
+            return None, None
+        if self.twin is None:
+            ds = self.dataset
+            try:
+                self.twin = MS2Dataset(
+                    ds.root,
+                    ds.split,
+                    img_size=ds.img_size,
+                    depth_folder=ds.depth_folder,
+                    with_rgb=True,
+                    sample_step=ds.sample_step,
+                    max_thermal=ds.max_thermal,
+                )
+            except FileNotFoundError:  # a dataset without RGB images: pictures without the RGB panel
+                self.available = False
+                return None, None
+            self.index = {sample: i for i, sample in enumerate(self.twin.samples)}
+        if (seq, frame) not in self.index:
+            return None, None
+        item = self.twin[self.index[(seq, frame)]]
+        mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
+        std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+        rgb = ((item["rgb"] * std + mean) * 255).clamp(0, 255).permute(1, 2, 0).numpy()
+        return rgb, float(item["confidence"])
 
 
 # ======================================================================================================================
@@ -1147,15 +1224,37 @@ def _profile(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | No
     if rt.main:
         result = profile_thermal_model(model, args.img_size, rt.device)
         h, w = args.img_size
-        rt.print(
-            f"thermal {args.mode} model ({model.config.encoder}, {h}x{w}, batch 1, {rt.device.type}):\n"
-            f"  model size   {result['params_m']:.2f} M parameters (encoder {result['encoder_params_m']:.2f} M)\n"
+        lines = [
+            f"thermal {args.mode} model ({model.config.encoder}, {h}x{w}, batch 1, {rt.device.type}):",
+            f"  model size   {result['params_m']:.2f} M parameters (encoder {result['encoder_params_m']:.2f} M)",
             f"  FLOPs        {result['flops_g']:.2f} G ({result['flops_g'] / 1e3:.4f} T; "
-            f"{result['macs_g']:.2f} G multiply-adds, fvcore's count)\n"
-            f"  inference    {result['ms_per_image']:.2f} ms per image"
-        )
+            f"{result['macs_g']:.2f} G multiply-adds, fvcore's count)",
+            f"  inference    {result['ms_per_image']:.2f} ms per image",
+        ]
+        lines.append(_profile_onnx(model, args, result))
+        rt.print("\n".join(lines))
         (Path(args.output_dir) / "profile.json").write_text(json.dumps(result, indent=1))
     return 0
+
+
+def _profile_onnx(model: nn.Module, args: argparse.Namespace, result: dict[str, Any]) -> str:
+    """The ONNX line of --profile (and its keys in ``result``): onnxruntime against eager PyTorch, both on the CPU."""
+    if args.no_onnx:
+        return "  ONNX         skipped (--no-onnx)"
+    try:
+        import onnx  # noqa: F401
+        import onnxruntime  # noqa: F401
+    except ImportError as error:
+        return f'  ONNX         skipped: {error.name} is not installed (pip install -e ".[export]")'
+    from export import onnx_cpu_timing
+
+    timing = onnx_cpu_timing(copy.deepcopy(model).cpu(), args.img_size)
+    result.update(timing)
+    onnx_ms, eager_ms = timing["onnx_cpu_ms_per_image"], timing["eager_cpu_ms_per_image"]
+    return (
+        f"  ONNX (CPU)   {onnx_ms:.2f} ms per image with onnxruntime vs {eager_ms:.2f} ms eager PyTorch on the CPU "
+        f"({eager_ms / onnx_ms:.2f}x; {int(timing['threads'])} thread(s), batch 1, median of interleaved runs)"
+    )
 
 
 def _eval_only(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any], root: Path) -> int:
