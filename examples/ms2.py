@@ -73,6 +73,7 @@ __all__ = [
     "normalize_thermal",
     "normalize_thermal_batch",
     "preprocess_batch",
+    "preprocess_thermal",
     "read_calib",
     "read_png",
     "read_png_size",
@@ -736,8 +737,8 @@ class MS2Dataset(Dataset):
         return array
 
     def _thermal(self, raw: np.ndarray, draw: _Draw, device: bool) -> Tensor:
-        if not (device or self.augment) and raw.shape == self.img_size:  # the counts themselves: integers
-            return torch.from_numpy(_normalize_counts_np(raw))[None].expand(3, -1, -1)
+        if not (device or self.augment):  # evaluation: the one function that predict.py also calls
+            return preprocess_thermal(raw, self.img_size)
         # Shift by the (integer) minimum before float32: exact, and it keeps the float32 resolution of the counts
         # (the percentile min-max that follows is shift invariant; the augmentation's clip is shifted with it).
         offset = 0.0 if device else float(raw.min())
@@ -785,6 +786,34 @@ class _Draw(NamedTuple):
     flip: bool
     brightness: float
     contrast: float
+
+
+def preprocess_thermal(raw: np.ndarray, size: Sequence[int]) -> Tensor:
+    """One raw thermal image -> the network input, exactly as ``MS2Dataset`` reads an evaluation frame.
+
+    Raw counts ``(H, W)`` (any integer or float dtype) are resized bilinearly (half-pixel) to ``size`` and normalized
+    as ``normalize_thermal`` (the image's own 1st-99th percentile clip, min-max, mean/std), in float32. Integer counts
+    at the network size take the exact histogram path; everything else is shifted by its minimum first (exact, and it
+    keeps float32's resolution of the counts). ``examples/predict.py`` calls this function, so a user's images are
+    preprocessed as in training.
+
+    Shape:
+        raw: ``(H, W)``; output ``(3, *size)`` float32 (the 3 channels are a stride-0 view of one).
+
+    Example:
+        >>> x = preprocess_thermal(np.arange(200, dtype=np.uint16).reshape(10, 20) + 3000, (10, 20))
+        >>> x.shape, x.dtype, round(x.min().item(), 4), round(x.max().item(), 4)
+        (torch.Size([3, 10, 20]), torch.float32, -2.0, 2.4444)
+    """
+    size = _check_size(size)
+    raw = np.asarray(raw)
+    if raw.ndim != 2 or not (np.issubdtype(raw.dtype, np.integer) or np.issubdtype(raw.dtype, np.floating)):
+        raise ValueError(f"raw thermal must be a 2-D array of counts, got {raw.dtype} of shape {raw.shape}")
+    if raw.shape == size and np.issubdtype(raw.dtype, np.unsignedinteger):  # the counts themselves: integers
+        return torch.from_numpy(_normalize_counts_np(raw))[None].expand(3, -1, -1)
+    x = raw.astype(np.float32)
+    x -= np.float32(raw.min())
+    return torch.from_numpy(_normalize_thermal_np(_resize_linear(x, size)))[None].expand(3, -1, -1)
 
 
 def _resize_linear(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:

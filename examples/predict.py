@@ -10,9 +10,9 @@ by file name, with the calibration as a ``calib.npy`` of MS^2 (``--calib``) or a
 
 Inputs are raw thermal images as cameras write them: 16-bit greyscale PNG or TIFF, or a 2-D ``.npy``. An 8-bit
 image is refused (the preprocessing expects raw counts) unless ``--input-bits 8`` says that 8-bit is what you
-have. Each image is preprocessed exactly as in training, with the functions of ``examples/ms2.py`` (bilinear resize
-of the raw counts to the network size, then the MSCRF normalization ``normalize_thermal``), and the prediction is
-resized back (bilinear) to the input size.
+have. Each image is preprocessed exactly as in training, by the function the reader itself calls for an evaluation
+frame, ``ms2.preprocess_thermal`` (bilinear resize of the raw counts to the network size, then the MSCRF
+normalization), and the prediction is resized back (bilinear) to the input size.
 
 Outputs per input ``NAME.ext`` in ``--output``, chosen by ``--save`` (all three by default):
 
@@ -53,9 +53,8 @@ if _EXAMPLES not in sys.path:
 # The training preprocessing, imported by name in this one place (examples/ms2.py owns it; never copied here).
 from ms2 import (  # noqa: E402
     DEPTH_SCALE,
-    THERMAL_MAX,
     calib_baseline_fx,
-    normalize_thermal,
+    preprocess_thermal,
     read_calib,
     read_png,
     resize_bilinear,
@@ -198,8 +197,7 @@ def network_size(model: nn.Module, ckpt: dict | None = None) -> tuple[int, int]:
 
 def preprocess(raw: np.ndarray, size: Sequence[int]) -> Tensor:
     """Raw ``(H, W)`` counts -> the network input ``(3, h, w)``, exactly as ``MS2Dataset`` does in training."""
-    counts = torch.from_numpy(np.ascontiguousarray(raw, dtype=np.float64))[None]
-    return normalize_thermal(resize_bilinear(counts, size), max_value=THERMAL_MAX)
+    return preprocess_thermal(raw, size)
 
 
 def _autocast(device: torch.device, amp: bool) -> contextlib.AbstractContextManager:
