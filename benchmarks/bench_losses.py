@@ -6,8 +6,14 @@ naive implementation (normalize each channel map, build both Gram matrices with 
 prints the ratios naive / ours. The naive ``positions`` form builds a (B, C, HW, HW) tensor; where that would not fit
 in ``--naive-budget-gib`` it runs on fewer channels (same B, H, W) and says so, and ours is measured at that size too.
 
+A second table gives the precision of both float32 forms against the naive form run in float64 on the same inputs,
+for a teacher that agrees with the student to a relative 1e-4 after normalization but is ``ratio`` times larger
+(real teachers and students differ in token norm by large factors): the relative error of the loss and of the
+student's gradient, in both argument orders (the worse one).
+
     python benchmarks/bench_losses.py                 # the three sizes of the issue, CPU
     python benchmarks/bench_losses.py --device cuda   # on a GPU
+    python benchmarks/bench_losses.py --precision-only
 """
 
 from __future__ import annotations
@@ -29,6 +35,8 @@ from thermo_distill.functional import correlation_loss
 
 SIZES = [(2, 768, 16, 40), (8, 384, 16, 40), (2, 768, 32, 80)]
 MODES = ("columns", "rows", "positions")
+PRECISION_SIZE = (2, 16, 16, 40)
+SCALE_RATIOS = (1e-6, 1e-3, 1e-2, 1.0, 3.1, 1e2, 1e3, 1e6)
 
 
 def naive_correlation(student: torch.Tensor, teacher: torch.Tensor, mode: str) -> torch.Tensor:
@@ -69,10 +77,15 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--naive-budget-gib", type=float, default=16.0, help="largest naive positions run")
+    parser.add_argument("--precision-only", action="store_true", help="only the precision table")
     args = parser.parse_args()
     device = torch.device(args.device)
     torch.manual_seed(0)
     print(f"machine: {machine_description()}; device {device}")
+    precision_table(device)
+    if args.precision_only:
+        return
+    print()
     header = (
         "| (B, C, H, W) | mode | ours ms | naive ms | speed-up | ours peak | naive peak | peak ratio "
         "| ours saved | naive saved | saved ratio |"
@@ -90,6 +103,44 @@ def main() -> None:
             for size in sizes:
                 run_naive = mode != "positions" or naive_positions_bytes(*size) <= args.naive_budget_gib * 2**30
                 print(row(size, mode, device, args.repeats, run_naive), flush=True)
+
+
+def _loss_and_grad(fn, student, teacher):
+    student = student.detach().clone().requires_grad_(True)
+    value = fn(student, teacher)
+    (grad,) = torch.autograd.grad(value, student)
+    return value.detach().double(), grad.double()
+
+
+def precision_table(device: torch.device) -> None:
+    """Relative error against the float64 naive form, at a relative difference of 1e-4 and a scale ratio."""
+    print(f"precision at {PRECISION_SIZE}, relative difference 1e-4 after normalization, teacher = ratio x student")
+    print_table_header(
+        "| scale ratio | mode | ours loss error | naive f32 loss error | ours grad error | naive f32 grad error |"
+    )
+    g = torch.Generator().manual_seed(1)
+    base = torch.randn(PRECISION_SIZE, generator=g, dtype=torch.float64)
+    other = base + 1e-4 * base.abs().mean() * torch.randn(PRECISION_SIZE, generator=g, dtype=torch.float64)
+    for ratio in SCALE_RATIOS:
+        for mode in MODES:
+            worst = {"ours": [0.0, 0.0], "naive": [0.0, 0.0]}
+            pairs = ((base, other * ratio), (other * ratio, base))
+            for s64, t64 in pairs:
+                s32, t32 = s64.float().to(device), t64.float().to(device)
+                s64, t64 = s32.double(), t32.double()  # the float32 inputs, exactly, in float64
+                ref_value, ref_grad = _loss_and_grad(lambda a, b: naive_correlation(a, b, mode), s64, t64)  # noqa: B023
+                forms = {
+                    "ours": lambda a, b: correlation_loss(a, b, mode=mode),  # noqa: B023
+                    "naive": lambda a, b: naive_correlation(a, b, mode),  # noqa: B023
+                }
+                for name, fn in forms.items():
+                    value, grad = _loss_and_grad(fn, s32, t32)
+                    loss_err = abs(float(value / ref_value) - 1)
+                    grad_err = float((grad - ref_grad).norm() / ref_grad.norm())
+                    worst[name] = [max(worst[name][0], loss_err), max(worst[name][1], grad_err)]
+            cells = [f"{ratio:g}", mode, *(f"{worst[k][i]:.1e}" for i in (0, 1) for k in ("ours", "naive"))]
+            cells = [cells[0], cells[1], cells[2], cells[3], cells[4], cells[5]]
+            print("| " + " | ".join(cells) + " |", flush=True)
 
 
 def row(size, mode, device, repeats, run_naive):

@@ -328,3 +328,39 @@ def test_errors_name_expected_and_received() -> None:
         MetricAccumulator("normals")
     with pytest.raises(ValueError, match=r"unknown option.*max_disp"):
         MetricAccumulator("depth", max_disp=10.0)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# no silent wrong results (issue 11)
+# ----------------------------------------------------------------------------------------------------------------------
+def test_nan_predictions_propagate_to_every_metric() -> None:
+    """Before: D1 and bad1-3 counted NaN pixels as correct (0.0) while EPE was NaN; delta counted them as wrong."""
+    gt = torch.full((2, 1, 4, 4), 20.0)
+    pred = gt + 0.5
+    pred[0, 0, 1, 2] = math.nan
+    disp = disparity_metrics(pred[:1], gt[:1])
+    assert all(math.isnan(disp[k]) for k in DISPARITY_METRIC_KEYS), disp
+    depth = depth_metrics(pred[:1], gt[:1])
+    assert all(math.isnan(depth[k]) for k in DEPTH_METRIC_KEYS), depth
+    # the accumulators: the NaN image makes the average NaN; a NaN-free batch stays finite
+    acc = DisparityMetricAccumulator()
+    acc.update(pred, gt)
+    assert math.isnan(acc.compute()["d1"])
+    assert disparity_metrics(pred[1:], gt[1:])["bad1"] == 0.0
+
+
+def test_accumulator_options_fail_at_construction() -> None:
+    """Before: DepthMetricAccumulator(min_depth=-1) was accepted and failed at the first update()."""
+    for kwargs, message in (
+        ({"min_depth": -1.0}, "min_depth"),
+        ({"min_depth": 0.0}, "min_depth must be > 0"),
+        ({"min_depth": 5.0, "max_depth": 1.0}, "min_depth < max_depth"),
+        ({"max_depth": math.inf}, "max_depth must be a finite number"),
+        ({"median_scaling": "yes"}, "median_scaling must be True or False"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            DepthMetricAccumulator(**kwargs)
+    with pytest.raises(ValueError, match="max_disp must be a positive finite number"):
+        DisparityMetricAccumulator(max_disp=-1.0)
+    with pytest.raises(ValueError, match="max_disp must be a positive finite number"):
+        MetricAccumulator("disparity", max_disp=math.inf)

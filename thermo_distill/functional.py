@@ -12,12 +12,14 @@ and black images give finite values and finite gradients.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
 from einops import rearrange
+from numpy import bool_ as np_bool
 from torch import Tensor
 
 __all__ = [
@@ -41,8 +43,11 @@ VERIFICATIONS = ("weight", "scale_student", "scale_teacher", None)
 _LUMA = (0.2126, 0.7152, 0.0722)
 # Largest population standard deviation of values in [0, 1] (half the pixels 0, half 1): C_CT / 0.5 lies in [0, 1].
 _MAX_STD_UNIT_INTERVAL = 0.5
-# Below this squared norm a map counts as zero: its normalized version is zero instead of 0/0.
-_TINY_SQUARED_NORM = 1e-24
+# Smallest accepted KL temperature: below it ``features / T`` overflows float32 for ordinary feature values.
+MIN_TEMPERATURE = 1e-4
+# luminance_confidence: with max_value=255, a float batch whose maximum is below this and that holds fractional
+# values is an image in [0, 1] (8-bit data is integer valued), scored as nearly black: refused.
+_UNIT_RANGE_MAX = 1.5
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -73,11 +78,18 @@ def _check_pair(student: Tensor, teacher: Tensor, *, min_ndim: int, max_ndim: in
     for name, x in (("student", student), ("teacher", teacher)):
         if x.ndim < min_ndim or (max_ndim is not None and x.ndim > max_ndim):
             raise ValueError(f"{name} must have shape {layout}, got {x.ndim}-D shape {tuple(x.shape)}")
+        if x.numel() == 0:  # B = 0 would give a NaN mean, H = 0 a correlation of 0 and no pooled value
+            raise ValueError(f"{name} must be non-empty, shape {layout} with every size >= 1, got {tuple(x.shape)}")
     if student.shape != teacher.shape:
         raise ValueError(
             f"student and teacher must have the same shape {layout}, got student {tuple(student.shape)} "
             f"and teacher {tuple(teacher.shape)}"
         )
+
+
+def _check_bool(value: object, name: str) -> None:
+    if not isinstance(value, bool):  # a string such as "no" is truthy: refuse instead of guessing
+        raise ValueError(f"{name} must be True or False, got {value!r}")
 
 
 def _check_weight(weight: Tensor | None, batch: int) -> None:
@@ -94,9 +106,19 @@ def _compute_dtype(*tensors: Tensor) -> torch.dtype:
 
 @contextmanager
 def _full_precision(x: Tensor):
-    """Disable autocast for ``x``'s device so matmuls and reductions below really run in float32/64."""
+    """Disable autocast for ``x``'s device so matmuls and reductions below really run in float32/64 (a device
+    without autocast, e.g. ``meta`` for shape inference, has nothing to disable)."""
+    available = getattr(torch.amp, "is_autocast_available", None)
+    if available is not None and not available(x.device.type):
+        yield
+        return
     with torch.autocast(device_type=x.device.type, enabled=False):
         yield
+
+
+def _has_data(x: Tensor) -> bool:
+    """Whether data-dependent checks can run: not while compiling, not on a meta tensor."""
+    return not _is_compiling() and x.device.type != "meta"
 
 
 def _reduce(per_sample: Tensor, reduction: str, weight: Tensor | None) -> Tensor:
@@ -109,22 +131,50 @@ def _reduce(per_sample: Tensor, reduction: str, weight: Tensor | None) -> Tensor
     return per_sample.mean()
 
 
+def _pow2_scale(x: Tensor, dims: tuple[int, ...]) -> Tensor:
+    """The power of two ``2^-e`` (kept dims) that brings ``max|x|`` over ``dims`` into [0.5, 1); 1 for a zero or
+    non-finite ``x`` (so NaN/Inf stay). Multiplying by it is exact, and after it squares can neither overflow nor
+    underflow: the scale-invariant losses stay scale invariant over the whole float range."""
+    x = x.detach()
+    amax = torch.maximum(x.amax(dim=dims, keepdim=True), -x.amin(dim=dims, keepdim=True)).to(torch.float64)
+    ok = (amax > 0) & torch.isfinite(amax)
+    # subnormals go below the smallest normal exponent: clamp so that 2^-e itself is finite in x's dtype
+    bound = 1000 if x.dtype == torch.float64 else 126
+    exponent = (torch.floor(torch.log2(torch.where(ok, amax, 1.0))) + 1).clamp(-bound, bound)
+    return torch.where(ok, torch.exp2(-exponent), 1.0).to(x.dtype)
+
+
+def _pow2_near(x: Tensor, max_exponent: int) -> Tensor:
+    """The power of two nearest positive finite ``x`` (elementwise; exponent clamped to +-``max_exponent``, so that
+    it is finite in the dtype it is used in), 1 elsewhere."""
+    ok = (x > 0) & torch.isfinite(x)
+    exponent = torch.round(torch.log2(torch.where(ok, x, 1.0))).clamp(-max_exponent, max_exponent)
+    return torch.where(ok, torch.exp2(exponent), 1.0)
+
+
 def _safe_norm(x: Tensor, dims: tuple[int, ...]) -> Tensor:
-    """Euclidean norm over ``dims`` (kept), exactly 0 for a zero input and with a zero (not NaN) gradient there."""
+    """Euclidean norm over ``dims`` (kept), exactly 0 for a zero input and with a zero (not NaN) gradient there;
+    NaN for a NaN input. Rescale ``x`` by :func:`_pow2_scale` first where the squares could over/underflow."""
     squared = x.square().sum(dim=dims, keepdim=True)
-    nonzero = squared > _TINY_SQUARED_NORM
+    nonzero = squared != 0
     return torch.where(nonzero, torch.where(nonzero, squared, 1.0).sqrt(), 0.0)
 
 
 def _safe_divide(num: Tensor, den: Tensor) -> Tensor:
-    """``num / den`` where ``den`` > 0, else 0 (the normalized version of a zero map is the zero map)."""
-    positive = den > 0
-    return torch.where(positive, num / torch.where(positive, den, 1.0), 0.0)
+    """``num / den`` where ``den`` != 0, else 0 (the normalized version of a zero map is the zero map); a NaN
+    ``den`` gives NaN."""
+    nonzero = den != 0
+    return torch.where(nonzero, num / torch.where(nonzero, den, 1.0), 0.0)
 
 
 # ----------------------------------------------------------------------------------------------------
 # map-level alignment: correlation (Gram) loss, Eq. 2
 # ----------------------------------------------------------------------------------------------------
+_MAP_DIMS = (-2, -1)
+# Elements per chunk of the float64 sum/difference: its float64 temporaries stay a few MiB whatever the map size.
+_CHUNK_ELEMENTS = 1 << 18
+
+
 def _inverse(norm: Tensor) -> Tensor:
     """``1 / norm`` where ``norm > 0``, else 0 (the normalized version of a zero map is the zero map)."""
     positive = norm > 0
@@ -133,32 +183,97 @@ def _inverse(norm: Tensor) -> Tensor:
 
 def _map_dot(a: Tensor, b: Tensor) -> Tensor:
     """``<a, b>`` over the last two dims, ``(..., H, W)`` -> ``(..., 1, 1)``."""
-    return (a * b).sum(dim=(-2, -1), keepdim=True)
+    return (a * b).sum(dim=_MAP_DIMS, keepdim=True)
 
 
-def _sum_and_difference(x: Tensor, y: Tensor, normalize: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """``S = X + Y``, ``D = X - Y`` of the (optionally unit-normalized) contiguous maps ``(..., H, W)``, and the
-    per-map inverse norms ``1/|x|``, ``1/|y|`` (0 for a zero map; 1 without normalization).
-
-    When the maps nearly agree, forming ``x/|x|`` and ``y/|y|`` and subtracting loses the digits that matter: each
-    unit map carries the rounding error of its norm, coherent over the whole map and of the order of D itself at a
-    relative difference of 1e-4. So D is built from the exact difference ``x - y`` instead:
-    ``D = (x - y)/|x| + y (1/|x| - 1/|y|)`` with ``1/|x| - 1/|y| = -<x - y, x + y> / (|x| |y| (|x| + |y|))``.
-    Where a map is zero the coefficients reduce to the plain difference of the unit maps (one of them is zero).
-    """
-    if not normalize:
-        one = torch.ones((), dtype=x.dtype, device=x.device)
-        return x + y, x - y, one, one
-    inv_x = _inverse(torch.linalg.vector_norm(x, dim=(-2, -1), keepdim=True))
-    inv_y = _inverse(torch.linalg.vector_norm(y, dim=(-2, -1), keepdim=True))
+def _exact_sum_and_difference(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """float64 maps ``(N, H, W)``: ``S``, ``D`` by the exact-difference form after power-of-two rescaling, and the
+    per-map ``a_x``, ``a_y``, ``1/|a_x x|``, ``1/|a_y y|`` (see :func:`_sum_and_difference`)."""
+    a_x, a_y = _pow2_scale(x, _MAP_DIMS), _pow2_scale(y, _MAP_DIMS)
+    x, y = x * a_x, y * a_y
+    norm_x = torch.linalg.vector_norm(x, dim=_MAP_DIMS, keepdim=True)
+    norm_y = torch.linalg.vector_norm(y, dim=_MAP_DIMS, keepdim=True)
+    both = (norm_x > 0) & (norm_y > 0) & torch.isfinite(norm_x) & torch.isfinite(norm_y)
+    align = torch.exp2(torch.where(both, torch.round(torch.log2(torch.where(both, norm_x / norm_y, 1.0))), 0.0))
+    y.mul_(align)
+    a_y, norm_y = a_y * align, norm_y * align
+    inv_x, inv_y = _inverse(norm_x), _inverse(norm_y)
     d = x - y
-    both = (inv_x > 0) & (inv_y > 0)
     gap_num = -(_map_dot(d, x) + _map_dot(d, y))
-    gap = torch.where(both, gap_num * inv_x * inv_y / torch.where(both, 1 / inv_x + 1 / inv_y, 1.0), 0.0)
+    gap = torch.where(both, gap_num * inv_x * inv_y / torch.where(both, norm_x + norm_y, 1.0), 0.0)
     # x = 0: D = -y/|y| = (x - y)/|y|;  y = 0: D = x/|x| = (x - y)/|x|;  both 0: D = 0.
     d = d.mul_(torch.where(inv_x > 0, inv_x, inv_y)).addcmul_(y, gap)
     s = torch.addcmul(d, y, 2 * inv_y)  # X + Y = D + 2Y
-    return s, d, inv_x, inv_y
+    return s, d, a_x, a_y, inv_x, inv_y
+
+
+def _sum_and_difference(
+    x: Tensor, y: Tensor, normalize: bool, gram_mode: str | None = None
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor | None]:
+    """``S = X + Y``, ``D = X - Y`` of the (optionally unit-normalized) contiguous maps ``(..., H, W)`` in the
+    inputs' dtype; and per map ``(..., 1, 1)`` float64: exact power-of-two scales ``a_x``, ``a_y`` (max-abs near 1)
+    and ``1/|a_x x|``, ``1/|a_y y|`` (all 1 without normalization; the backward scales by them so that none of its
+    factors over/underflows).
+
+    Precision. Forming ``X = x/|x|`` and ``Y = y/|y|`` in float32 and subtracting loses the digits that matter when
+    the maps nearly agree: each unit map carries the rounding error of its norm, coherent over the map and of the
+    order of D itself at a relative difference of 1e-4. The exact-difference form
+    ``D = (x - y)/|x| + y (1/|x| - 1/|y|)`` fixes that only when ``|x|`` and ``|y|`` are close: at a scale gap
+    (teacher = 100 x student) its two terms are 100 x D and cancel. So float32 maps are normalized and subtracted
+    in float64, on chunks of maps into preallocated buffers (the float64 temporaries stay a few MiB whatever the
+    size): the norms' rounding (1e-16) is far below what a float32 D resolves, whatever the scale ratio, and float32
+    values squared in float64 neither overflow nor underflow.
+
+    float64 maps keep the exact-difference form, with ``1/|x| - 1/|y| = -<x - y, x + y> / (|x| |y| (|x| + |y|))``,
+    after scaling each map by a power of two (exact) that brings its max-abs near 1 (no over/underflow) and y by
+    the power of two that brings its norm within a factor sqrt(2) of x's (what cancels is then at most ~0.4 of the
+    unit scale). A zero map's unit map is zero; NaN/Inf in a map make its S and D non-finite.
+
+    With ``gram_mode``, also the ``K x K`` Gram ``X_m^T X_m`` of x's unit map (``_as_matrices(X, gram_mode)``), in
+    the inputs' dtype (what the closed-form gradient's projection needs); else None.
+    """
+    if not normalize:
+        one = torch.ones((), dtype=torch.float64, device=x.device)
+        return x + y, x - y, one, one, one, one, None
+    lead, (h, w) = x.shape[:-2], x.shape[-2:]
+    xf, yf = x.reshape(-1, h, w), y.reshape(-1, h, w)
+    gram = None
+    if x.dtype == torch.float64:
+        s, d, a_x, a_y, inv_x, inv_y = _exact_sum_and_difference(xf, yf)
+        if gram_mode is not None:
+            unit = _as_matrices(xf * (a_x * inv_x), gram_mode)
+            gram = torch.matmul(unit.transpose(-2, -1), unit)
+    else:
+        n = xf.shape[0]
+        step = min(n, max(1, _CHUNK_ELEMENTS // max(1, h * w)))
+        s, d = torch.empty_like(xf), torch.empty_like(xf)
+        inv_x = torch.empty((n, 1, 1), dtype=torch.float64, device=x.device)
+        inv_y = torch.empty_like(inv_x)
+        unit_x = torch.empty((step, h, w), dtype=torch.float64, device=x.device)
+        unit_y = torch.empty_like(unit_x)
+        if gram_mode is not None:
+            side = w if gram_mode == "columns" else h
+            gram = torch.empty((n, side, side), dtype=x.dtype, device=x.device)
+            gram_buffer = torch.empty((step, side, side), dtype=torch.float64, device=x.device)
+        for i in range(0, n, step):
+            j = min(i + step, n)
+            ux, uy = unit_x[: j - i].copy_(xf[i:j]), unit_y[: j - i].copy_(yf[i:j])
+            inv_x[i:j] = _inverse(torch.linalg.vector_norm(ux, dim=_MAP_DIMS, keepdim=True))
+            inv_y[i:j] = _inverse(torch.linalg.vector_norm(uy, dim=_MAP_DIMS, keepdim=True))
+            ux.mul_(inv_x[i:j])
+            uy.mul_(inv_y[i:j])
+            if gram is not None:
+                u_m = _as_matrices(ux, gram_mode)
+                gram[i:j].copy_(torch.bmm(u_m.transpose(-2, -1), u_m, out=gram_buffer[: j - i]))
+            s[i:j].copy_(ux).add_(uy)  # S = X + Y has no cancellation: float32 rounding is fine
+            d[i:j].copy_(ux.sub_(uy))  # D in float64, then rounded once; no allocation in the loop
+        # the powers of two nearest 1/|x|, 1/|y|: a_x x has a norm near 1 (no over/underflow in the backward)
+        a_x, a_y = _pow2_near(inv_x, 126), _pow2_near(inv_y, 126)  # float32 keeps 2^126 finite
+        inv_x, inv_y = inv_x / a_x, inv_y / a_y
+    a_x, a_y, inv_x, inv_y = (t.reshape(*lead, 1, 1) for t in (a_x, a_y, inv_x, inv_y))
+    if gram is not None:
+        gram = gram.reshape(*lead, *gram.shape[-2:])
+    return s.reshape(x.shape).to(x.dtype), d.reshape(x.shape).to(x.dtype), a_x, a_y, inv_x, inv_y, gram
 
 
 def _as_matrices(t: Tensor, mode: str) -> Tensor:
@@ -192,6 +307,25 @@ def _two_products(
     return out.reshape(*batch, *out.shape[-2:])
 
 
+def _gram_difference_autograd(x: Tensor, y: Tensor, mode: str, normalize: bool) -> Tensor:
+    """``||X^T X - Y^T Y||_F^2`` per map in plain differentiable float64 ops (the S/D form, no matrix larger than
+    ``min(R, K)^2``): what :class:`_GramDifference` differentiates through when a second derivative is asked for."""
+    x, y = x.to(torch.float64), y.to(torch.float64)
+    if normalize:
+        x = x * _pow2_scale(x, _MAP_DIMS)  # a locally constant exact factor: no gradient lost
+        y = y * _pow2_scale(y, _MAP_DIMS)
+        x = _safe_divide(x, _safe_norm(x, _MAP_DIMS))
+        y = _safe_divide(y, _safe_norm(y, _MAP_DIMS))
+    s_m, d_m = _as_matrices(x + y, mode), _as_matrices(x - y, mode)
+    if s_m.shape[-1] <= s_m.shape[-2]:
+        a = torch.matmul(s_m.transpose(-2, -1), d_m)
+        return ((a + a.transpose(-2, -1)) / 2).square().sum(dim=(-2, -1))
+    p = torch.matmul(s_m, s_m.transpose(-2, -1))
+    e = torch.matmul(d_m, d_m.transpose(-2, -1))
+    q = torch.matmul(d_m, s_m.transpose(-2, -1))
+    return ((p * e).sum(dim=(-2, -1)) + (q * q.transpose(-2, -1)).sum(dim=(-2, -1))) / 2
+
+
 class _GramDifference(torch.autograd.Function):
     """Per channel map ``||X^T X - Y^T Y||_F^2``, maps ``(B, C, H, W)`` -> ``(B, C)``; X are the ``R x K`` matrices
     of ``mode`` and the Gram matrices ``K x K``.
@@ -204,28 +338,34 @@ class _GramDifference(torch.autograd.Function):
     The gradient is the closed form ``dL/dX = 4 X M``, ``dL/dY = -4 Y M``, projected for the normalization
     (``g_x = (g_X - X <X, g_X>)/|x|`` with ``<X, X M> = c_x = <X^T X, M>`` and ``c_y = c_x - L``):
 
-    - ``K <= R``: ``g_x = x (4 g / |x|^2) (M - c_x I)`` and ``g_y = -y (4 g / |y|^2) (M - c_y I)``; saved for it:
-      the inputs and the small ``K x K`` matrix M;
+    - ``K <= R``: ``g_x = x' (4 g a_x / |x'|^2) (M - c_x I)`` with ``x' = a_x x`` (the exact power-of-two rescaling,
+      so that neither factor over/underflows), and ``g_y`` alike with ``-M + c_y I``; saved for it: the inputs and
+      the small ``K x K`` matrix M;
     - ``K > R``: ``4 X M = (P + Q) D + (Q^T + E) S``, ``4 Y M = (P - Q) D + (Q^T - E) S``, ``c_x = <P + Q^T, Q + E>/4``;
       saved: S, D (what the naive form saves as the normalized maps) and the ``R x R`` products.
+
+    Double backward (``create_graph=True``, e.g. a gradient penalty) differentiates the plain-op form
+    :func:`_gram_difference_autograd` of the same value instead of the closed form, from the saved inputs.
     """
 
     @staticmethod
     def forward(ctx, x: Tensor, y: Tensor, mode: str, normalize: bool) -> Tensor:
-        s, d, inv_x, inv_y = _sum_and_difference(x.contiguous(), y.contiguous(), normalize)
+        rows, cols = (x.shape[-2], x.shape[-1]) if mode == "columns" else (x.shape[-1], x.shape[-2])
+        if mode == "positions":
+            rows, cols = 1, x.shape[-2] * x.shape[-1]
+        gram_mode = mode if normalize and cols <= rows else None
+        s, d, a_x, a_y, inv_x, inv_y, gram = _sum_and_difference(x.contiguous(), y.contiguous(), normalize, gram_mode)
         s_m, d_m = _as_matrices(s, mode), _as_matrices(d, mode)
-        rows, cols = s_m.shape[-2], s_m.shape[-1]
-        ctx.mode, ctx.small_gram, ctx.input_shape = mode, cols <= rows, x.shape
+        ctx.mode, ctx.normalize, ctx.small_gram, ctx.input_shape = mode, normalize, cols <= rows, x.shape
         if ctx.small_gram:
             a = torch.matmul(s_m.transpose(-2, -1), d_m)  # (K, K)
             m = (a + a.transpose(-2, -1)) / 2
             value = m.square().sum(dim=(-2, -1))
             c_x = c_y = None
             if normalize:
-                x_m = _as_matrices(x, mode)
-                c_x = (torch.matmul(x_m.transpose(-2, -1), x_m) * m).sum(dim=(-2, -1), keepdim=True) * inv_x.square()
+                c_x = (gram * m).sum(dim=(-2, -1), keepdim=True)  # <X^T X, M> with the unit map's Gram
                 c_y = c_x - value[..., None, None]
-            ctx.save_for_backward(x, y, m, inv_x, inv_y, c_x, c_y)
+            ctx.save_for_backward(x, y, m, a_x, a_y, inv_x, inv_y, c_x, c_y)
             return value
         p = torch.matmul(s_m, s_m.transpose(-2, -1))  # (R, R)
         e = torch.matmul(d_m, d_m.transpose(-2, -1))
@@ -237,33 +377,44 @@ class _GramDifference(torch.autograd.Function):
             # c_x = <P + Q^T, Q + E>/4 = (<P + E, Q> + <P, E> + <Q^T, Q>)/4, the last two being 2L (E is symmetric)
             c_x = (((p + e) * q).sum(dim=(-2, -1), keepdim=True) + 2 * value[..., None, None]) / 4
             c_y = c_x - value[..., None, None]
-        ctx.save_for_backward(s_m, d_m, p, e, q, inv_x, inv_y, c_x, c_y)
+        ctx.save_for_backward(x, y, s_m, d_m, p, e, q, a_x, a_y, inv_x, inv_y, c_x, c_y)
         return value
 
     @staticmethod
-    @torch.autograd.function.once_differentiable
     def backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None, None, None]:
         mode, need_x, need_y = ctx.mode, ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        if torch.is_grad_enabled():
+            return _GramDifference._differentiable_backward(ctx, grad)
         g = grad[..., None, None]
         g_x = g_y = None
         if ctx.small_gram:
-            x, y, m, inv_x, inv_y, c_x, c_y = ctx.saved_tensors
+            x, y, m, a_x, a_y, inv_x, inv_y, c_x, c_y = ctx.saved_tensors
             eye = _eye_like(m)
             if need_x:
-                coef = 4 * g * m if c_x is None else (4 * g * inv_x.square()) * (m - c_x * eye)
-                g_x = torch.matmul(_as_matrices(x, mode), coef)
+                if c_x is None:
+                    g_x = torch.matmul(_as_matrices(x, mode), 4 * g * m)
+                else:
+                    # x_m (4 g / |x|^2)(M - c_x I) = (x_m C) a_x with C = 4 g a_x inv'^2 (M - c_x I) ~ 1/|x|:
+                    # neither C nor x_m C over/underflows whatever the scale of x
+                    coef = ((4 * a_x * inv_x.square()) * g) * (m - c_x * eye)
+                    g_x = torch.matmul(_as_matrices(x, mode), coef.to(x.dtype)).mul_(a_x.to(x.dtype))
             if need_y:
-                coef = -4 * g * m if c_y is None else (-4 * g * inv_y.square()) * (m - c_y * eye)
-                g_y = torch.matmul(_as_matrices(y, mode), coef)
+                if c_y is None:
+                    g_y = torch.matmul(_as_matrices(y, mode), -4 * g * m)
+                else:
+                    coef = ((-4 * a_y * inv_y.square()) * g) * (m - c_y * eye)
+                    g_y = torch.matmul(_as_matrices(y, mode), coef.to(y.dtype)).mul_(a_y.to(y.dtype))
         else:
-            s_m, d_m, p, e, q, inv_x, inv_y, c_x, c_y = ctx.saved_tensors
+            _, _, s_m, d_m, p, e, q, a_x, a_y, inv_x, inv_y, c_x, c_y = ctx.saved_tensors
             qt = q.transpose(-2, -1)
             if need_x:
-                # scale * ((P + Q - 2 c_x I) D + (Q^T + E - 2 c_x I) S)
-                g_x = _two_products(p + q, d_m, qt + e, s_m, None if c_x is None else -2 * c_x, g * inv_x)
+                # scale * ((P + Q - 2 c_x I) D + (Q^T + E - 2 c_x I) S), scale = g / |x| (float64, then float32)
+                scale = (g * (a_x * inv_x)).to(s_m.dtype)
+                g_x = _two_products(p + q, d_m, qt + e, s_m, None if c_x is None else -2 * c_x, scale)
             if need_y:
                 # -scale * ((P - Q + 2 c_y I) D + (Q^T - E - 2 c_y I) S)
-                g_y = _two_products(p - q, d_m, qt - e, s_m, None if c_y is None else 2 * c_y, -g * inv_y, -1)
+                scale = (-g * (a_y * inv_y)).to(s_m.dtype)
+                g_y = _two_products(p - q, d_m, qt - e, s_m, None if c_y is None else 2 * c_y, scale, -1)
         if mode == "rows":
             g_x = None if g_x is None else g_x.transpose(-2, -1)
             g_y = None if g_y is None else g_y.transpose(-2, -1)
@@ -271,6 +422,15 @@ class _GramDifference(torch.autograd.Function):
             g_x = None if g_x is None else g_x.reshape(ctx.input_shape)
             g_y = None if g_y is None else g_y.reshape(ctx.input_shape)
         return g_x, g_y, None, None
+
+    @staticmethod
+    def _differentiable_backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None, None, None]:
+        x, y = ctx.saved_tensors[:2]
+        need = [t for t, n in zip((x, y), ctx.needs_input_grad[:2], strict=True) if n]
+        value = _gram_difference_autograd(x, y, ctx.mode, ctx.normalize)
+        grads = iter(torch.autograd.grad(value, need, grad.to(value.dtype), create_graph=True, allow_unused=True))
+        out = [next(grads).to(t.dtype) if n else None for t, n in zip((x, y), ctx.needs_input_grad[:2], strict=True)]
+        return out[0], out[1], None, None
 
 
 def correlation_loss(
@@ -317,6 +477,7 @@ def correlation_loss(
     """
     _check_pair(student, teacher, min_ndim=4, max_ndim=4, layout="(B, C, H, W)")
     _check_choice(mode, CORRELATION_MODES, "mode")
+    _check_bool(normalize, "normalize")
     _check_choice(reduction, REDUCTIONS, "reduction")
     _check_weight(weight, student.shape[0])
     dtype = _compute_dtype(student, teacher)
@@ -366,7 +527,8 @@ def pooled_cosine_loss(
     r"""Latent-level cosine loss, paper Eq. 4-5: :math:`1 - \cos(\bar f_{THR}, \bar f_{RGB})` per sample.
 
     The maps are globally pooled over every dim after C (``pool="max"`` as the paper, or ``"avg"``). A zero pooled
-    vector has cosine 0 with anything (loss 1), never NaN.
+    vector (exactly zero) has cosine 0 with anything (loss 1); any other vector is rescaled by a power of two
+    before squaring, so the loss is scale invariant over the whole float range. NaN/Inf inputs give NaN.
 
     Args:
         student: thermal features.
@@ -391,15 +553,24 @@ def pooled_cosine_loss(
     with _full_precision(student):
         s, t = _pooled_pair(student, teacher, pool)
         dims = (-1,)
+        # rescale by a power of two near the max-abs before squaring: the cosine of 1e-25- or 1e18-sized vectors
+        s, t = s * _pow2_scale(s, dims), t * _pow2_scale(t, dims)
         cosine = (_safe_divide(s, _safe_norm(s, dims)) * _safe_divide(t, _safe_norm(t, dims))).sum(dim=-1)
-        return _reduce(1.0 - cosine, reduction, weight)
+        # 1 - cos is in [0, 2]; rounding can give -1.2e-7 for parallel vectors (clamp keeps NaN)
+        return _reduce((1.0 - cosine).clamp(0.0, 2.0), reduction, weight)
 
 
-def _check_temperature(temperature: float) -> None:
-    if isinstance(temperature, bool) or not isinstance(temperature, (int, float)):
+def _check_temperature(temperature: float) -> float:
+    """Validate T (Python or NumPy number) and return it as a float."""
+    if isinstance(temperature, bool) or not isinstance(temperature, numbers.Real):
         raise ValueError(f"temperature must be a positive number, got {temperature!r}")
-    if not (temperature > 0 and math.isfinite(temperature)):
-        raise ValueError(f"temperature must be a positive finite number, got {temperature}")
+    temperature = float(temperature)
+    if not (temperature >= MIN_TEMPERATURE and math.isfinite(temperature)):
+        raise ValueError(
+            f"temperature must be a positive finite number, got {temperature} (at least {MIN_TEMPERATURE}: "
+            "smaller ones overflow the logits features / T in float32)"
+        )
+    return temperature
 
 
 def temperature_kl_loss(
@@ -437,7 +608,8 @@ def temperature_kl_loss(
         tensor([0., 0.])
     """
     _check_pair(student, teacher, min_ndim=2, max_ndim=None, layout="(B, C, *spatial)")
-    _check_temperature(temperature)
+    temperature = _check_temperature(temperature)
+    _check_bool(t_squared, "t_squared")
     _check_choice(pool, POOLS, "pool")
     _check_choice(reduction, REDUCTIONS, "reduction")
     _check_weight(weight, student.shape[0])
@@ -447,6 +619,7 @@ def temperature_kl_loss(
         log_p_teacher = torch.log_softmax(t / temperature, dim=-1)
         # exp(log p) * (log p - log q): finite even where p underflows to 0 (0 * finite).
         kl = (log_p_teacher.exp() * (log_p_teacher - log_p_student)).sum(dim=-1)
+        kl = kl.clamp_min(0.0)  # KL >= 0; rounding can give -9.5e-8 for equal inputs (clamp keeps NaN)
         if t_squared:
             kl = kl * temperature**2
         return _reduce(kl, reduction, weight)
@@ -455,6 +628,13 @@ def temperature_kl_loss(
 # ----------------------------------------------------------------------------------------------------
 # verification: brightness-contrast confidence, Eq. 8-11
 # ----------------------------------------------------------------------------------------------------
+def _check_max_value(max_value: float) -> None:
+    if isinstance(max_value, bool) or not isinstance(max_value, numbers.Real):
+        raise ValueError(f"max_value must be a positive finite number, got {max_value!r}")
+    if not (max_value > 0 and math.isfinite(max_value)):
+        raise ValueError(f"max_value must be a positive finite number, got {max_value}")
+
+
 def luminance_confidence(rgb: Tensor, *, max_value: float = 255.0, contrast_norm: str = "max") -> Tensor:
     r"""Brightness-contrast confidence of RGB images, paper Eq. 8-11, in [0, 1].
 
@@ -467,6 +647,10 @@ def luminance_confidence(rgb: Tensor, *, max_value: float = 255.0, contrast_norm
     - ``"none"``: the raw standard deviation (in [0, 0.5]).
 
     A black image gives 0, a white one 0.5, a half-black half-white one 0.75.
+
+    With ``max_value > 1.5``, a floating-point batch whose maximum is below 1.5 and that holds fractional values is
+    refused (``ValueError`` naming ``max_value=1.0``): it is an image in [0, 1] that would be scored ~0.002 and turn
+    the distillation off. Integer-valued dark batches (true 8-bit data, e.g. black frames) are accepted.
 
     Args:
         rgb: images with values in ``[0, max_value]`` (not mean/std normalized); integer dtypes are accepted.
@@ -488,10 +672,11 @@ def luminance_confidence(rgb: Tensor, *, max_value: float = 255.0, contrast_norm
         raise ValueError(f"rgb must have a real floating point or integer dtype, got {rgb.dtype}")
     if rgb.ndim != 4 or rgb.shape[1] != 3:
         raise ValueError(f"rgb must have shape (B, 3, H, W), got {tuple(rgb.shape)}")
-    if not (max_value > 0 and math.isfinite(max_value)):
-        raise ValueError(f"max_value must be a positive finite number, got {max_value}")
+    _check_max_value(max_value)
     _check_choice(contrast_norm, CONTRAST_NORMS, "contrast_norm")
-    if not _is_compiling() and rgb.numel() > 0:
+    if rgb.numel() == 0:
+        raise ValueError(f"rgb must be non-empty, got shape {tuple(rgb.shape)}")
+    if _has_data(rgb):
         low, high = torch.aminmax(rgb.detach())
         if low < 0:
             raise ValueError(
@@ -503,6 +688,15 @@ def luminance_confidence(rgb: Tensor, *, max_value: float = 255.0, contrast_norm
                 f"rgb must hold raw intensities in [0, {max_value}], got a maximum of {high.item():.4g}; "
                 "pass the right max_value (255 for 8-bit images, 1.0 for images in [0, 1])"
             )
+        if max_value > _UNIT_RANGE_MAX and high < _UNIT_RANGE_MAX and rgb.is_floating_point():
+            # A whole batch at most 1.5 out of 255: either pitch black 8-bit images (integer values, accepted) or
+            # images in [0, 1] (fractional values) that would be scored ~0.002 and switch distillation off.
+            if bool((rgb.detach() != rgb.detach().round()).any()):
+                raise ValueError(
+                    f"rgb looks like images in [0, 1] (maximum {high.item():.4g}, fractional values) but "
+                    f"max_value={max_value}: they would be scored as nearly black (confidence ~0) and switch the "
+                    "distillation off; pass max_value=1.0 (or scale the images to [0, 255])"
+                )
     dtype = torch.float64 if rgb.dtype == torch.float64 else torch.float32
     with _full_precision(rgb):
         unit = rgb.to(dtype) / max_value
@@ -537,10 +731,15 @@ def tokens_to_map(tokens: Tensor, grid: tuple[int, int], *, prefix_tokens: int =
     if not isinstance(tokens, Tensor) or tokens.ndim != 3:
         shape = tuple(tokens.shape) if isinstance(tokens, Tensor) else type(tokens).__name__
         raise ValueError(f"tokens must have shape (B, P + H*W, C), got {shape}")
-    if len(grid) != 2 or not all(isinstance(g, int) and not isinstance(g, bool) and g > 0 for g in grid):
+
+    def is_int(v: object) -> bool:  # Python or NumPy integers, not bools
+        return isinstance(v, numbers.Integral) and not isinstance(v, (bool, np_bool))
+
+    if len(grid) != 2 or not all(is_int(g) and g > 0 for g in grid):
         raise ValueError(f"grid must be two positive ints (H, W), got {grid!r}")
-    if isinstance(prefix_tokens, bool) or not isinstance(prefix_tokens, int) or prefix_tokens < 0:
+    if not is_int(prefix_tokens) or prefix_tokens < 0:
         raise ValueError(f"prefix_tokens must be a non-negative int, got {prefix_tokens!r}")
+    grid, prefix_tokens = (int(grid[0]), int(grid[1])), int(prefix_tokens)
     height, width = grid
     expected = prefix_tokens + height * width
     if tokens.shape[1] != expected:
@@ -592,7 +791,7 @@ class SupervisionOutput:
 
 
 def _check_lambda(value: float, name: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0 or not math.isfinite(value):
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not value >= 0 or not math.isfinite(value):
         raise ValueError(f"{name} must be a non-negative finite number, got {value!r}")
 
 
@@ -607,6 +806,11 @@ def _check_loss_options(
     _check_temperature(temperature)
     for value, name in ((lambda_map, "lambda_map"), (lambda_cos, "lambda_cos"), (lambda_kl, "lambda_kl")):
         _check_lambda(value, name)
+    if lambda_map == 0 and lambda_cos == 0 and lambda_kl == 0:
+        raise ValueError(
+            "lambda_map, lambda_cos and lambda_kl are all 0: the alignment loss would be a constant without a "
+            "gradient; give at least one a positive weight (or do not use the supervision)"
+        )
     return verification
 
 
@@ -663,6 +867,8 @@ def hierarchical_loss(
         torch.Size([3])
     """
     verification = _check_loss_options(verification, corr_mode, temperature, lambda_map, lambda_cos, lambda_kl)
+    temperature = float(temperature)
+    _check_bool(normalize, "normalize")
     if isinstance(student_maps, Tensor) or isinstance(teacher_maps, Tensor):
         raise ValueError("student_maps and teacher_maps must be sequences of (B, C, H, W) tensors, one per layer")
     student_maps, teacher_maps = list(student_maps), list(teacher_maps)
@@ -689,6 +895,13 @@ def hierarchical_loss(
         _check_float(confidence, "confidence")
         if confidence.shape != (batch,):
             raise ValueError(f"confidence must have shape (B,) = ({batch},), got {tuple(confidence.shape)}")
+        if _has_data(confidence):
+            low, high = torch.aminmax(confidence.detach())
+            if low < 0 or high > 1:  # NaN compares False: it passes and propagates
+                raise ValueError(
+                    f"confidence must lie in [0, 1] (luminance_confidence's range), got values in "
+                    f"[{low.item():.4g}, {high.item():.4g}]; outside it the weighted loss can go negative"
+                )
         confidence = confidence.detach().to(device=device, dtype=dtype)
     mode = verification if confidence is not None else None
     weight = confidence if mode == "weight" else None

@@ -26,6 +26,7 @@ class CorrelationLoss(nn.Module):
     def __init__(self, *, mode: str = "columns", normalize: bool = True, reduction: str = "mean") -> None:
         super().__init__()
         F._check_choice(mode, F.CORRELATION_MODES, "mode")
+        F._check_bool(normalize, "normalize")
         F._check_choice(reduction, F.REDUCTIONS, "reduction")
         self.mode, self.normalize, self.reduction = mode, normalize, reduction
 
@@ -90,7 +91,8 @@ class TemperatureKLLoss(nn.Module):
         t_squared: bool = False,
     ) -> None:
         super().__init__()
-        F._check_temperature(temperature)
+        temperature = F._check_temperature(temperature)
+        F._check_bool(t_squared, "t_squared")
         F._check_choice(pool, F.POOLS, "pool")
         F._check_choice(reduction, F.REDUCTIONS, "reduction")
         self.temperature, self.pool, self.reduction, self.t_squared = temperature, pool, reduction, t_squared

@@ -41,6 +41,7 @@ Example:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -107,6 +108,12 @@ def _median(x: torch.Tensor) -> torch.Tensor:
 # ------------------------------------------------------------------------------------------------
 # per-image metric rows: (N_valid_images, K) float64, one row per image that has at least one valid pixel
 # ------------------------------------------------------------------------------------------------
+def _rate(hit: torch.Tensor, err: torch.Tensor) -> torch.Tensor:
+    """The fraction of pixels where ``hit``; NaN if any ``err`` is NaN (a comparison with NaN is False, so a NaN
+    prediction would otherwise count as correct for "> N px" and as wrong for delta, silently)."""
+    return torch.where(err.isnan().any(), torch.nan, hit.double().mean())
+
+
 def _check_range(low: float, high: float, low_name: str, high_name: str) -> None:
     if not (0.0 <= low < high):
         raise ValueError(f"expected 0 <= {low_name} < {high_name}, got {low_name}={low}, {high_name}={high}")
@@ -149,9 +156,9 @@ def _depth_rows(
                     (diff.square() / g).mean(),
                     diff.square().mean().sqrt(),
                     (g.log() - p.log()).square().mean().sqrt(),
-                    (ratio < 1.25).double().mean(),
-                    (ratio < 1.25**2).double().mean(),
-                    (ratio < 1.25**3).double().mean(),
+                    _rate(ratio < 1.25, ratio),
+                    _rate(ratio < 1.25**2, ratio),
+                    _rate(ratio < 1.25**3, ratio),
                 ]
             )
         )
@@ -175,10 +182,10 @@ def _disparity_rows(pred: torch.Tensor, gt: torch.Tensor, *, max_disp: float = 1
             torch.stack(
                 [
                     err.mean(),
-                    ((err > 3.0) & (err > 0.05 * g.abs())).double().mean(),
-                    (err > 1.0).double().mean(),
-                    (err > 2.0).double().mean(),
-                    (err > 3.0).double().mean(),
+                    _rate((err > 3.0) & (err > 0.05 * g.abs()), err),
+                    _rate(err > 1.0, err),
+                    _rate(err > 2.0, err),
+                    _rate(err > 3.0, err),
                 ]
             )
         )
@@ -297,7 +304,26 @@ class MetricAccumulator:
                 f"unknown option(s) {sorted(unknown)} for kind={kind!r}; expected a subset of {sorted(allowed)}"
             )
         self.options = dict(options)
+        self._check_options()
         self.reset()
+
+    def _check_options(self) -> None:
+        """Fail at construction on options that every ``update()`` would refuse (e.g. ``min_depth=-1``)."""
+        o = self.options
+        if self.kind == "depth":
+            low, high = o.get("min_depth", 1e-3), o.get("max_depth", 80.0)
+            for name, value in (("min_depth", low), ("max_depth", high)):
+                if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                    raise ValueError(f"{name} must be a finite number, got {value!r}")
+            _check_range(low, high, "min_depth", "max_depth")
+            if low <= 0.0:
+                raise ValueError(f"min_depth must be > 0 (the prediction is clamped to it before a log), got {low}")
+            if not isinstance(o.get("median_scaling", False), bool):
+                raise ValueError(f"median_scaling must be True or False, got {o['median_scaling']!r}")
+        else:
+            value = o.get("max_disp", 192.0)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0 < value < math.inf):
+                raise ValueError(f"max_disp must be a positive finite number, got {value!r}")
 
     def reset(self) -> None:
         """Forget everything accumulated (locally and from the last ``sync()``)."""

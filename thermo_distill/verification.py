@@ -30,8 +30,7 @@ class LuminanceConfidence(nn.Module):
     def __init__(self, max_value: float = 255.0, contrast_norm: str = "max") -> None:
         super().__init__()
         F._check_choice(contrast_norm, F.CONTRAST_NORMS, "contrast_norm")
-        if not max_value > 0:
-            raise ValueError(f"max_value must be a positive number, got {max_value}")
+        F._check_max_value(max_value)
         self.max_value, self.contrast_norm = float(max_value), contrast_norm
 
     def forward(self, rgb: Tensor) -> Tensor:
