@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import errno
 import json
 import math
 import os
@@ -69,6 +70,7 @@ from mscrf import (  # noqa: E402
     silog_loss,
 )
 
+from thermo_distill.functional import MIN_TEMPERATURE  # noqa: E402
 from thermo_distill.metrics import MetricAccumulator  # noqa: E402
 from thermo_distill.supervision import HierarchicalSupervision  # noqa: E402
 
@@ -167,6 +169,20 @@ _SETTINGS = ("mode", "img_size", "depth_folder", "median_scaling", "seed", "synt
 # ======================================================================================================================
 # command line
 # ======================================================================================================================
+def _json_object(text: str) -> dict[str, Any]:
+    """argparse type of --encoder-kwargs / --teacher-kwargs: a JSON object with string keys."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise argparse.ArgumentTypeError(
+            f"not valid JSON ({error.msg} at position {error.pos}): {text!r}; expected an object such as "
+            '\'{"embed_dim": 96, "depth": 6, "num_heads": 3}\''
+        ) from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object {{...}}, got {type(value).__name__}: {text!r}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command line; every flag whose default depends on --synthetic/--mode/--resume parses to None."""
     p = argparse.ArgumentParser(
@@ -198,14 +214,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument(
         "--encoder-kwargs",
-        type=json.loads,
+        type=_json_object,
         default=None,
         help="JSON dict of extra timm.create_model arguments of the student encoder (and of the teacher when it is "
         'the same model), e.g. \'{"embed_dim": 96, "depth": 6, "num_heads": 3}\'',
     )
     g.add_argument(
         "--teacher-kwargs",
-        type=json.loads,
+        type=_json_object,
         default=None,
         help="JSON dict of extra timm.create_model arguments of the teacher [the student's when the same model]",
     )
@@ -305,6 +321,8 @@ def resolve_args(args: argparse.Namespace, saved: Mapping[str, Any] | None = Non
     """
     out = argparse.Namespace(**vars(args))
     out.explicit = sorted(k for k, v in vars(args).items() if v is not None)
+    if saved and getattr(args, "resume", None) is not None:
+        _check_resume_flags(out, saved)
     if saved:
         for key in _RESTORED:
             if key == "synthetic" and out.data_root is not None:
@@ -334,6 +352,43 @@ def resolve_args(args: argparse.Namespace, saved: Mapping[str, Any] | None = Non
     return out
 
 
+# What a resumed run cannot change: the architecture (the checkpoint's weights, wrapper and optimizer state are
+# of that network). Flags that are applied on resume: lr, weight decay, epochs (said in the log), and the loss
+# weights, batch size, steps, data options, which are read from args as in a fresh run.
+_ARCHITECTURE = (
+    "mode",
+    "backbone",
+    "teacher_backbone",
+    "preset",
+    "encoder_kwargs",
+    "teacher_kwargs",
+    "img_size",
+    "max_disp",
+    "matching_features",
+    "align_layers",
+    "no_distill",
+)
+
+
+def _check_resume_flags(args: argparse.Namespace, saved: Mapping[str, Any]) -> None:
+    """Refuse, with --resume, flags that would silently not apply (the architecture, --weights)."""
+    if args.weights is not None:
+        raise ValueError(
+            f"--weights {args.weights} with --resume: the student's weights come from {args.resume}; "
+            "to start a new run from an encoder checkpoint, leave out --resume"
+        )
+    for key in _ARCHITECTURE:
+        given = getattr(args, key, None)
+        if given is None or key not in saved:
+            continue
+        normalized = _plain(tuple(given) if isinstance(given, list) else given)
+        if normalized != saved[key]:
+            raise ValueError(
+                f"--{key.replace('_', '-')} {normalized} with --resume: {args.resume} was trained with "
+                f"{saved[key]}; the architecture of a resumed run cannot change (start a new run instead)"
+            )
+
+
 def _preset_for(backbone: str) -> str:
     name = backbone.lower()
     if "large" in name or "vitl" in name:
@@ -355,11 +410,18 @@ def _validate(a: argparse.Namespace) -> None:
     need(a.workers >= 0, f"--workers must be >= 0, got {a.workers}")
     need(a.num_vis >= 0, f"--num-vis must be >= 0, got {a.num_vis}")
     need(a.lr > 0 and math.isfinite(a.lr), f"--lr must be a positive number, got {a.lr}")
-    need(a.weight_decay >= 0, f"--weight-decay must be >= 0, got {a.weight_decay}")
+    need(
+        a.weight_decay >= 0 and math.isfinite(a.weight_decay),
+        f"--weight-decay must be a finite number >= 0, got {a.weight_decay}",
+    )
     for name in ("lambda_map", "lambda_cos", "lambda_kl"):
         value = getattr(a, name)
         need(value >= 0 and math.isfinite(value), f"--{name.replace('_', '-')} must be >= 0, got {value}")
-    need(a.temperature > 0, f"--temperature must be > 0, got {a.temperature}")
+    need(
+        a.temperature >= MIN_TEMPERATURE and math.isfinite(a.temperature),
+        f"--temperature must be a finite number >= {MIN_TEMPERATURE} (smaller ones overflow the KL logits "
+        f"features / T: NaN at the first step), got {a.temperature}",
+    )
     need(a.max_disp >= 32 and a.max_disp % 32 == 0, f"--max-disp must be a positive multiple of 32, got {a.max_disp}")
     for name in ("encoder_kwargs", "teacher_kwargs"):
         value = getattr(a, name)
@@ -370,6 +432,16 @@ def _validate(a: argparse.Namespace) -> None:
         need(
             not (a.no_map and a.no_latent),
             "--no-map together with --no-latent leaves no alignment term: use --no-distill for the baseline",
+        )
+        weights = (
+            0.0 if a.no_map else a.lambda_map,
+            0.0 if a.no_latent else a.lambda_cos,
+            0.0 if a.no_latent else a.lambda_kl,
+        )
+        need(
+            any(w > 0 for w in weights),
+            f"--lambda-map {weights[0]}, --lambda-cos {weights[1]} and --lambda-kl {weights[2]} leave no alignment "
+            "term (the teacher would run for nothing): use --no-distill for the baseline",
         )
     if a.eval_only:
         need(a.checkpoint is not None, "--eval-only needs --checkpoint PATH (student.pt, best.pt or last.pt)")
@@ -734,13 +806,89 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         )
     if ckpt.get("version", 0) > CHECKPOINT_VERSION:
         raise ValueError(f"{path}: checkpoint version {ckpt.get('version')} is newer than {CHECKPOINT_VERSION}")
+    kind = ckpt.get("kind")
+    if kind not in _REQUIRED_KEYS:
+        raise ValueError(f"{path}: unknown checkpoint kind {kind!r}, expected one of {sorted(_REQUIRED_KEYS)}")
+    missing = [k for k in _REQUIRED_KEYS[kind] if k not in ckpt]
+    if missing:
+        raise ValueError(f"{path}: a {kind} checkpoint of examples/train_ms2.py without {missing} (damaged or edited)")
     return ckpt
 
 
+_STUDENT_KEYS = ("model_config", "model", "settings")
+_REQUIRED_KEYS = {
+    "student": _STUDENT_KEYS,
+    "train": (
+        *_STUDENT_KEYS,
+        *("wrapper", "optimizer", "scheduler", "epoch", "step", "best_val", "best_epoch", "rng", "args"),
+        *("train_depth_sum", "train_depth_count"),
+    ),
+}
+
+
 def _atomic_save(obj: Any, path: Path) -> None:
+    """Write ``path`` so that a kill or a full disk never leaves it half-written: into ``path.tmp``, flushed to the
+    disk, then renamed over ``path``. On any error the ``.tmp`` is removed; a full disk raises an ``OSError`` that
+    says "no space left" and names the path."""
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as file:
+            torch.save(obj, file)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(tmp, path)
+    except BaseException as error:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        full = (isinstance(error, OSError) and error.errno == errno.ENOSPC) or (
+            isinstance(error, RuntimeError) and "No space left" in str(error)  # torch's zip writer
+        )
+        if full:
+            message = f"no space left on device while writing {path} (nothing was replaced)"
+            raise OSError(errno.ENOSPC, message) from error
+        raise
+
+
+def _checkpoint_epoch(path: Path) -> int | None:
+    """The epoch a checkpoint holds, or None when it cannot be read."""
+    try:
+        return int(load_checkpoint(path)["epoch"])
+    except (ValueError, KeyError, OSError):
+        return None
+
+
+def reconcile_best(resume: Path, ckpt: Mapping[str, Any], output_dir: Path) -> str | None:
+    """Make ``output_dir/best.pt`` hold the epoch that the resumed checkpoint names as best; returns what was done.
+
+    Each epoch writes last.pt, then (when it improved) best.pt, each atomically. A kill between the two renames
+    leaves last.pt saying "best epoch N" while best.pt holds an earlier epoch; at that instant last.pt *is* the best
+    state, so best.pt is repaired from it. A best.pt of another run folder (resuming into a new --output-dir) is
+    copied when it holds the right epoch.
+
+    Raises:
+        ValueError: best.pt holds another epoch and last.pt is not that best state (cannot be repaired).
+    """
+    best_epoch = int(ckpt["best_epoch"])
+    if best_epoch < 1:
+        return None
+    target = output_dir / "best.pt"
+    candidates = [target] + ([resume.with_name("best.pt")] if resume.with_name("best.pt") != target else [])
+    found = {c: _checkpoint_epoch(c) for c in candidates if c.is_file()}
+    for candidate, epoch in found.items():
+        if epoch == best_epoch:
+            if candidate != target:
+                shutil.copyfile(candidate, target)
+                return f"copied {candidate} (epoch {epoch}) to {target}"
+            return None
+    if best_epoch == int(ckpt["epoch"]):
+        _atomic_save(dict(ckpt), target)
+        held = ", ".join(f"{c} held epoch {e}" for c, e in found.items()) or "there was no best.pt"
+        return f"repaired {target} from {resume} (epoch {best_epoch}, the best): {held} (a run killed while saving)"
+    held = ", ".join(f"{c} holds epoch {e}" for c, e in found.items()) or "no best.pt"
+    raise ValueError(
+        f"{resume} records the best epoch {best_epoch} but {held}; best.pt cannot be repaired from {resume} "
+        f"(epoch {ckpt['epoch']})"
+    )
 
 
 def student_checkpoint(model: nn.Module, args: argparse.Namespace, extra: Mapping[str, Any]) -> dict[str, Any]:
@@ -956,13 +1104,16 @@ def profile_thermal_model(
 class Logger:
     """JSONL always, TensorBoard when importable; rank 0 only."""
 
-    def __init__(self, output_dir: Path, rt: Runtime, *, append: bool) -> None:
+    def __init__(self, output_dir: Path, rt: Runtime, *, append: bool, resume_step: int | None = None) -> None:
         self.active = rt.main
         self.file = None
         self.writer = None
         if not self.active:
             return
-        self.file = open(output_dir / "log.jsonl", "a" if append else "w", encoding="utf-8")  # noqa: SIM115
+        path = output_dir / "log.jsonl"
+        if append and resume_step is not None and path.is_file():
+            _truncate_log(path, resume_step)
+        self.file = open(path, "a" if append else "w", encoding="utf-8")  # noqa: SIM115
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
@@ -976,7 +1127,9 @@ class Logger:
         if not self.active:
             return
         record = {"type": kind, "step": step, **fields, **values}
-        self.file.write(json.dumps(record) + "\n")
+        # strict JSON: NaN/Inf (which json writes as bare NaN, not valid JSON) are written as null
+        record = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in record.items()}
+        self.file.write(json.dumps(record, allow_nan=False) + "\n")
         self.file.flush()
         if self.writer is not None:
             for key, value in values.items():
@@ -988,6 +1141,23 @@ class Logger:
             self.file.close()
         if self.writer is not None:
             self.writer.close()
+
+
+def _truncate_log(path: Path, resume_step: int) -> None:
+    """Drop the rows a resumed run will write again: everything after the checkpoint's step (a run killed mid-epoch
+    logged train rows past its last.pt), and the test rows of a finished run at that step. Atomic rewrite."""
+    kept = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a line cut by the kill
+        step, kind = record.get("step", 0), record.get("type", "")
+        if step < resume_step or (step == resume_step and kind in ("train", "val")):
+            kept.append(line)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(line + "\n" for line in kept), encoding="utf-8")
+    os.replace(tmp, path)
 
 
 def _progress(iterable: Iterable, rt: Runtime, desc: str, total: int | None = None) -> Iterable:
@@ -1024,6 +1194,8 @@ def _main(parsed: argparse.Namespace, rt: Runtime) -> int:
     if parsed.resume is not None and ckpt.get("kind") != "train":
         raise ValueError(f"--resume needs last.pt or best.pt (a training checkpoint), got a {ckpt.get('kind')} one")
     args = resolve_args(parsed, saved)
+    if ckpt is None and not args.profile:
+        _check_backbones(args)
     if args.output_dir is None:  # a resumed run continues in its folder; an evaluation writes beside the checkpoint
         if args.resume is not None:
             args.output_dir = Path(args.resume).parent
@@ -1033,7 +1205,7 @@ def _main(parsed: argparse.Namespace, rt: Runtime) -> int:
             args.output_dir = Path("runs") / f"{'synthetic' if args.synthetic else 'ms2'}_{args.mode}"
     output_dir = Path(args.output_dir)
     if rt.main:
-        output_dir.mkdir(parents=True, exist_ok=True)
+        _prepare_output_dir(output_dir)
     rt.barrier()
     seed_everything(args.seed)
 
@@ -1065,6 +1237,53 @@ def _main(parsed: argparse.Namespace, rt: Runtime) -> int:
             temp.cleanup()
 
 
+def _check_backbones(args: argparse.Namespace) -> None:
+    """--backbone / --teacher-backbone must be timm ViTs that accept --encoder-kwargs / --teacher-kwargs: built on
+    the meta device (no memory, no weights, no download) so that a wrong name or keyword fails at start."""
+    try:
+        config = model_config(args)
+    except (ValueError, TypeError, KeyError) as error:
+        raise ValueError(f"--backbone {args.backbone} / --preset {args.preset}: {error}") from error
+    checks = [("--backbone", "--encoder-kwargs", config.encoder, dict(config.encoder_kwargs))]
+    if not args.no_distill:
+        if args.teacher_kwargs is not None:
+            kwargs = dict(args.teacher_kwargs)
+        elif args.teacher_backbone == config.encoder:
+            kwargs = dict(config.encoder_kwargs)
+        else:
+            kwargs = {}
+        checks.append(("--teacher-backbone", "--teacher-kwargs", args.teacher_backbone, kwargs))
+    import timm
+
+    for flag, kwargs_flag, name, kwargs in checks:
+        if not timm.is_model(name):
+            close = timm.list_models(f"{name.split('_')[0]}_*")[:5] if "_" in name else []
+            raise ValueError(f"{flag} {name}: not a timm model" + (f" (e.g. {', '.join(close)})" if close else ""))
+        try:
+            with torch.device("meta"):
+                build_encoder(name, img_size=tuple(args.img_size), pretrained=False, **kwargs)
+        except TypeError as error:
+            if "img_size" in str(error):  # e.g. a ResNet: no img_size argument
+                error = f"not a timm ViT ({error}); expected a VisionTransformer/Eva-style model such as vit_*"
+            elif "not a timm ViT" not in str(error):
+                error = f"{error} (check {kwargs_flag} {json.dumps(kwargs)})"
+            raise ValueError(f"{flag} {name}: {error}") from None
+        except (ValueError, RuntimeError, AssertionError) as error:
+            raise ValueError(f"{flag} {name} with {kwargs_flag} {json.dumps(kwargs)}: {error}") from error
+
+
+def _prepare_output_dir(output_dir: Path) -> None:
+    """Create --output-dir, refusing a file or a folder this process cannot write (before any work is done)."""
+    if output_dir.exists() and not output_dir.is_dir():
+        raise ValueError(f"--output-dir {output_dir} is a file, not a folder")
+    try:
+        output_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise ValueError(f"--output-dir {output_dir}: cannot create it ({error.strerror})") from error
+    if not os.access(output_dir, os.W_OK | os.X_OK):
+        raise ValueError(f"--output-dir {output_dir} is not writable")
+
+
 def _load_model(ckpt: Mapping[str, Any], device: torch.device) -> nn.Module:
     config = MSCRFConfig.from_dict(ckpt["model_config"])
     model = build_mscrf(config)
@@ -1092,7 +1311,11 @@ def _eval_only(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any], r
     model = _load_model(ckpt, rt.device)
     rt.print(f"evaluating {args.checkpoint} ({ckpt.get('kind')}, epoch {ckpt.get('epoch')}) on {root}")
     output_dir = Path(args.output_dir)
+    # named after the evaluated checkpoint: never over the training's metrics.json (student.pt's result)
+    args.metrics_file = f"metrics_{Path(args.checkpoint).stem}.json"
     results, baselines = evaluate_tests(model, args, rt, root, ckpt.get("train_mean_depth"), output_dir / "vis")
+    for split, values in results.items():
+        _check_finite_metrics(values, f"the {split} metrics of {args.checkpoint}")
     _report(args, rt, results, baselines, ckpt.get("train_mean_depth"), output_dir)
     return 0
 
@@ -1107,7 +1330,8 @@ def _report(
 ) -> None:
     if not rt.main:
         return
-    (output_dir / "metrics.json").write_text(json.dumps(results, indent=1))
+    metrics_path = output_dir / getattr(args, "metrics_file", "metrics.json")
+    metrics_path.write_text(json.dumps(results, indent=1, allow_nan=False))
     method = "MSCRF" if args.no_distill else "RGB-HS"
     scaling = "median scaling" if args.median_scaling else "metric depth, no median scaling"
     title = f"{method} ({args.mode.capitalize()}) on {'synthetic ' if args.synthetic else ''}MS^2 test sets ({scaling})"
@@ -1123,7 +1347,7 @@ def _report(
         ours, base = results["avg"]["abs_rel"], baselines["avg"]["abs_rel"]
         verdict = f"{base / ours:.1f}x lower" if ours < base else "NOT below it"
         print(f"\navg test AbsRel {ours:.3f} vs {base:.3f} for the mean-depth predictor ({verdict})", flush=True)
-    print(f"wrote {output_dir / 'metrics.json'}", flush=True)
+    print(f"wrote {metrics_path}", flush=True)
 
 
 def _random_init_warning(args: argparse.Namespace, rt: Runtime) -> None:
@@ -1139,6 +1363,65 @@ def _random_init_warning(args: argparse.Namespace, rt: Runtime) -> None:
             "or --pretrained). The paper's results need DINOv3 weights: a random teacher gives random targets. "
             "Running anyway."
         )
+
+
+def _check_has_ground_truth(dataset: Dataset, split: str) -> None:
+    """Fail at start when no sample of ``split`` has a valid ground-truth pixel (validation would fail after the
+    first epoch). Reads samples until the first valid one: one sample on a real split."""
+    for index in range(len(dataset)):
+        depth = dataset[index]["depth"]
+        if bool((torch.as_tensor(depth) > 1e-3).any()):
+            return
+    root = getattr(dataset, "root", "")
+    raise ValueError(
+        f"the {split} split ({len(dataset)} samples{f' under {root}' if root else ''}) has no valid ground-truth "
+        "pixel (depth > 1e-3 m): check --depth-folder and the split file"
+    )
+
+
+def _check_finite_weights(net: nn.Module, step: int, epoch: int) -> None:
+    """Non-finite weights end the run (before they are saved): an error naming the step and the tensors."""
+    bad, total = [], 0
+    for name, tensor in unwrap(net).state_dict().items():
+        if tensor.is_floating_point():
+            total += 1
+            if not bool(torch.isfinite(tensor).all()):
+                bad.append(name)
+    if bad:
+        raise FloatingPointError(
+            f"{len(bad)} of {total} weight tensors are non-finite after step {step} (epoch {epoch + 1}), e.g. "
+            f"{bad[:3]}; nothing was saved for this epoch (lower --lr, check --weight-decay and the data)"
+        )
+
+
+def _check_finite_metrics(values: Mapping[str, float], what: str) -> None:
+    bad = {k: v for k, v in values.items() if not math.isfinite(v)}
+    if bad:
+        raise FloatingPointError(f"{what} are not finite: {bad} (the model predicts NaN/Inf)")
+
+
+def _apply_resume_flags(
+    args: argparse.Namespace, saved: Mapping[str, Any], optimizer: torch.optim.Optimizer, scheduler: Any
+) -> list[str]:
+    """Apply --lr, --weight-decay (and report --epochs) given with --resume: the loaded optimizer and scheduler
+    states would otherwise silently keep the checkpoint's values. Returns the log lines."""
+    lines = []
+    if "lr" in args.explicit and saved.get("lr") not in (None, args.lr):
+        # the cosine schedule keeps its position and restarts from the new base lr
+        scheduler.base_lrs = [args.lr for _ in optimizer.param_groups]
+        t_cur, t_i, eta_min = scheduler.T_cur, scheduler.T_i, scheduler.eta_min
+        lr_now = eta_min + (args.lr - eta_min) * (1 + math.cos(math.pi * t_cur / t_i)) / 2
+        for group in optimizer.param_groups:
+            group["lr"], group["initial_lr"] = lr_now, args.lr
+        scheduler._last_lr = [lr_now for _ in optimizer.param_groups]
+        lines.append(f"resume: --lr {args.lr:g} applied (was {saved['lr']:g}): this epoch's lr {lr_now:.3g}")
+    if "weight_decay" in args.explicit and saved.get("weight_decay") not in (None, args.weight_decay):
+        for group in optimizer.param_groups:
+            group["weight_decay"] = args.weight_decay
+        lines.append(f"resume: --weight-decay {args.weight_decay:g} applied (was {saved['weight_decay']:g})")
+    if "epochs" in args.explicit and saved.get("epochs") not in (None, args.epochs):
+        lines.append(f"resume: --epochs {args.epochs} applied (was {saved['epochs']})")
+    return lines
 
 
 def _train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None, root: Path) -> int:
@@ -1159,6 +1442,7 @@ def _train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None
     sampler = DistributedSampler(
         train_set, num_replicas=rt.world, rank=rt.rank, shuffle=True, seed=args.seed, drop_last=True
     )
+    _check_has_ground_truth(val_set, "val")
     train_loader = make_loader(train_set, args, rt, train=True, sampler=sampler)
     val_loader = make_loader(val_set, args, rt, train=False)
     steps_per_epoch = min(len(train_loader), args.max_steps)
@@ -1195,10 +1479,14 @@ def _train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None
         best_val, best_epoch = float(ckpt["best_val"]), int(ckpt["best_epoch"])
         depth_sum, depth_count = float(ckpt["train_depth_sum"]), float(ckpt["train_depth_count"])
         set_rng_state(ckpt["rng"])
-        resume_best = Path(args.resume).with_name("best.pt")
-        if rt.main and resume_best.is_file() and not (output_dir / "best.pt").exists():
-            shutil.copyfile(resume_best, output_dir / "best.pt")
+        if rt.main:
+            done = reconcile_best(Path(args.resume), ckpt, output_dir)
+            if done:
+                rt.print(f"WARNING: {done}")
+        rt.barrier()
         rt.print(f"resumed {args.resume}: epoch {start_epoch}, step {step}, best val AbsRel {best_val:.4f}")
+        for line in _apply_resume_flags(args, ckpt.get("args") or {}, optimizer, scheduler):
+            rt.print(line)
 
     h, w = args.img_size
     rt.print(
@@ -1208,7 +1496,7 @@ def _train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None
         + f"{h}x{w}, {len(train_set)} train / {len(val_set)} val images, {steps_per_epoch} steps x {args.epochs} "
         f"epochs, batch {args.batch_size} x {rt.world} process(es), {rt.device}; output {output_dir}"
     )
-    logger = Logger(output_dir, rt, append=ckpt is not None)
+    logger = Logger(output_dir, rt, append=ckpt is not None, resume_step=step if ckpt is not None else None)
 
     def checkpoint(epoch: int, val_metrics: Mapping[str, float]) -> dict[str, Any]:
         return {
@@ -1268,6 +1556,7 @@ def _train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None
                     if hasattr(bar, "set_postfix"):
                         bar.set_postfix(loss=f"{values['loss']:.3f}")
             scheduler.step()
+            _check_finite_weights(net, step, epoch)
             epoch_sum, epoch_count = rt.sum(seen_depth.tolist())  # the mean-depth baseline sees every rank's data
             depth_sum, depth_count = depth_sum + epoch_sum, depth_count + epoch_count
             rt.sync_buffers(model)  # BatchNorm statistics of rank 0 (the saved ones) for validation on every rank
@@ -1280,6 +1569,7 @@ def _train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None
                 desc="val",
                 vis_prefix=output_dir / "vis" / f"val_e{epoch + 1:03d}",
             )["metrics"]
+            _check_finite_metrics(val, f"the val metrics after epoch {epoch + 1} (step {step})")
             logger.log("val", step, val, epoch=epoch)
             improved = val["abs_rel"] < best_val
             if improved:
@@ -1303,6 +1593,8 @@ def _train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None
     best_path = output_dir / "best.pt"
     if best_path.is_file():
         best = load_checkpoint(best_path)
+        if int(best["epoch"]) != best_epoch:  # the run wrote both: another process changed best.pt
+            raise ValueError(f"{best_path} holds epoch {best['epoch']} but this run's best epoch is {best_epoch}")
         model.load_state_dict(best["model"])
         best_epoch = int(best["epoch"])
     else:
@@ -1311,6 +1603,8 @@ def _train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None
         hs.remove()
     mean_depth = depth_sum / max(depth_count, 1.0)
     results, baselines = evaluate_tests(model, args, rt, root, mean_depth, output_dir / "vis")
+    for split, values in results.items():
+        _check_finite_metrics(values, f"the {split} metrics of the best epoch {best_epoch} (step {step})")
     if rt.main:
         _atomic_save(
             student_checkpoint(model, args, {"epoch": best_epoch, "train_mean_depth": mean_depth}),
@@ -1326,6 +1620,6 @@ def _train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None
 if __name__ == "__main__":
     try:
         sys.exit(main())
-    except (ValueError, FileNotFoundError) as error:
+    except (ValueError, OSError, FloatingPointError) as error:
         print(f"train_ms2.py: error: {error}", file=sys.stderr)
         sys.exit(2)

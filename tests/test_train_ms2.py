@@ -12,10 +12,13 @@ import io
 import json
 import math
 import os
+import shutil
 import socket
 import sys
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 import torch
 import torch.distributed as dist
@@ -174,7 +177,7 @@ def test_eval_only_reproduces_metrics(mono_run: dict, name: str, tmp_path: Path)
     assert "TestSet" in stdout
     # img-size, depth folder, scaling come from the checkpoint; the batch size of the evaluation too (best.pt).
     expected = json.loads((mono_run["out"] / "metrics.json").read_text())
-    got = json.loads((tmp_path / "metrics.json").read_text())
+    got = json.loads((tmp_path / f"metrics_{Path(name).stem}.json").read_text())  # named after the checkpoint
     assert sorted(got) == sorted(expected)
     for split in expected:
         for key, value in expected[split].items():
@@ -219,7 +222,7 @@ def test_stereo_end_to_end(mono_run: dict, tmp_path: Path, distill: bool) -> Non
         again = tmp_path / "eval"
         run(["--eval-only", "--checkpoint", str(out / "student.pt"), "--data-root", str(mono_run["root"]),
              "--output-dir", str(again)])  # fmt: skip
-        got = json.loads((again / "metrics.json").read_text())
+        got = json.loads((again / "metrics_student.json").read_text())  # named after the checkpoint
         for split in metrics:
             assert got[split] == pytest.approx(metrics[split], rel=1e-6, abs=1e-9)
 
@@ -283,7 +286,7 @@ def test_ddp_two_processes_match_one(mono_run: dict, tmp_path: Path) -> None:
     single = tmp_path / "single"
     run(["--eval-only", "--checkpoint", str(out / "student.pt"), "--data-root", str(mono_run["root"]),
          "--output-dir", str(single)])  # fmt: skip
-    expected = json.loads((single / "metrics.json").read_text())
+    expected = json.loads((single / "metrics_student.json").read_text())
     got = json.loads((out / "metrics.json").read_text())
     for split in expected:
         assert got[split] == pytest.approx(expected[split], rel=1e-5, abs=1e-7), split
@@ -365,3 +368,192 @@ def test_profile_counts_params_flops_and_time(tmp_path: Path) -> None:
     run([*flags, "--img-size", "32", "64", "--mode", "stereo"])
     stereo = json.loads((tmp_path / "profile.json").read_text())
     assert stereo["params_m"] > got["params_m"] and stereo["flops_g"] > got["flops_g"]  # two views, cost volumes
+
+
+# --------------------------------------------------------------------------------------------------- issue 11
+
+
+def _strict_json(text: str) -> object:
+    def refuse(constant: str) -> None:
+        raise ValueError(f"not strict JSON: {constant}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+@pytest.fixture(scope="module")
+def two_epochs(mono_run: dict) -> dict:
+    """An uninterrupted 2-epoch run (epoch 2 improves: val AbsRel 1.10 -> 0.40), the reference of the kill tests."""
+    out = mono_run["base"] / "two_epochs"
+    run(common(mono_run["root"], out, "--teacher-kwargs", TEACHER_KWARGS, "--epochs", "2"))
+    assert torch.load(out / "last.pt", map_location="cpu", weights_only=True)["best_epoch"] == 2
+    return {"root": mono_run["root"], "out": out}
+
+
+class _Killed(BaseException):
+    """Stands for SIGKILL: not an Exception, so nothing in the script handles it."""
+
+
+def _killed_run(root: Path, out: Path, monkeypatch: pytest.MonkeyPatch, name: str, epoch: int) -> None:
+    """Train 2 epochs, 'killed' when the script is about to replace ``name`` with the state of ``epoch``."""
+    save = train_ms2._atomic_save
+
+    def killing_save(obj, path):
+        if path.name == name and isinstance(obj, dict) and obj.get("epoch") == epoch:
+            raise _Killed
+        save(obj, path)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(train_ms2, "_atomic_save", killing_save)
+        with pytest.raises(_Killed), contextlib.redirect_stdout(io.StringIO()):
+            train_ms2.main(common(root, out, "--teacher-kwargs", TEACHER_KWARGS, "--epochs", "2"))
+
+
+def test_kill_while_best_is_written_keeps_the_best_epoch(two_epochs: dict, tmp_path: Path, monkeypatch) -> None:
+    """Item 5. last.pt (epoch 2, "best epoch 2") is written, the kill comes before best.pt is replaced: before,
+    --resume exited 0 with student.pt = epoch 1. Now the resume repairs best.pt from last.pt."""
+    out = tmp_path / "killed"
+    _killed_run(two_epochs["root"], out, monkeypatch, "best.pt", 2)
+    assert torch.load(out / "best.pt", map_location="cpu", weights_only=True)["epoch"] == 1  # the files disagree
+    stdout = run(["--resume", str(out / "last.pt"), "--data-root", str(two_epochs["root"])])
+    assert "repaired" in stdout and "best.pt" in stdout
+    for name in ("best.pt", "student.pt"):
+        assert torch.load(out / name, map_location="cpu", weights_only=True)["epoch"] == 2, name
+    expected = json.loads((two_epochs["out"] / "metrics.json").read_text())
+    got = json.loads((out / "metrics.json").read_text())
+    for split, values in expected.items():
+        assert got[split] == pytest.approx(values, rel=1e-6), split
+
+
+def test_kill_mid_epoch_resume_leaves_no_duplicated_log_rows(two_epochs: dict, tmp_path: Path, monkeypatch) -> None:
+    """Errors list. Killed after epoch 2 was logged but before its last.pt: the resume redoes epoch 2 and, before,
+    appended its rows a second time."""
+    out = tmp_path / "killed"
+    _killed_run(two_epochs["root"], out, monkeypatch, "last.pt", 2)
+    assert [r["step"] for r in read_log(out / "log.jsonl") if r["type"] == "train"] == [1, 2, 3, 4]
+    run(["--resume", str(out / "last.pt"), "--data-root", str(two_epochs["root"])])
+    rows = read_log(out / "log.jsonl")
+    keys = [(r["type"], r["step"]) for r in rows]
+    assert len(keys) == len(set(keys)), keys
+    got, expected = train_losses(out / "log.jsonl"), train_losses(two_epochs["out"] / "log.jsonl")
+    assert [s for s, _ in got] == [s for s, _ in expected] == [1, 2, 3, 4]
+    assert [v for _, v in got] == pytest.approx([v for _, v in expected], rel=1e-6)
+    assert [r["step"] for r in rows if r["type"] == "val"] == [2, 4]
+
+
+def test_resume_applies_lr_weight_decay_epochs_and_refuses_architecture(two_epochs: dict, tmp_path: Path) -> None:
+    """Item 6. Before, --lr and --weight-decay given with --resume were recorded as applied and ignored (the loaded
+    optimizer kept its values) and --backbone was ignored."""
+    last, root = two_epochs["out"] / "last.pt", str(two_epochs["root"])
+    out = tmp_path / "more"
+    argv = ["--resume", str(last), "--data-root", root, "--output-dir", str(out), "--num-vis", "0"]
+    stdout = run([*argv, "--epochs", "3", "--lr", "1e-3", "--weight-decay", "0.05"])
+    assert "--lr 0.001 applied (was 0.0001)" in stdout and "--weight-decay 0.05 applied (was 0.01)" in stdout
+    assert "--epochs 3 applied (was 2)" in stdout
+    ckpt = torch.load(out / "last.pt", map_location="cpu", weights_only=True)
+    assert ckpt["epoch"] == 3 and ckpt["args"]["lr"] == 1e-3 and ckpt["args"]["weight_decay"] == 0.05
+    assert all(g["weight_decay"] == 0.05 for g in ckpt["optimizer"]["param_groups"])
+    # the cosine schedule (T_0 = 10, eta_min = 1e-6) keeps its position (epoch 3) and restarts from the new base
+    lr = [r["lr"] for r in read_log(out / "log.jsonl") if r["type"] == "train"]
+    assert lr == pytest.approx([1e-6 + (1e-3 - 1e-6) * (1 + math.cos(math.pi * 2 / 10)) / 2] * 2)
+    assert (out / "best.pt").is_file()  # the best of the first folder, copied
+    for flags, message in (
+        (["--backbone", "vit_base_patch16_dinov3"], "architecture of a resumed run cannot change"),
+        (["--img-size", "64", "128"], "architecture of a resumed run cannot change"),
+        (["--no-distill"], "architecture of a resumed run cannot change"),
+        (["--weights", str(last)], "the student's weights come from"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            train_ms2.main([*argv, *flags])
+
+
+def test_eval_only_never_overwrites_the_training_metrics(two_epochs: dict) -> None:
+    """Item 7. Before, --eval-only --checkpoint run/last.pt wrote run/metrics.json (student.pt's result)."""
+    out = two_epochs["out"]
+    before = (out / "metrics.json").read_bytes()
+    stdout = run(["--eval-only", "--checkpoint", str(out / "last.pt"), "--data-root", str(two_epochs["root"])])
+    assert (out / "metrics.json").read_bytes() == before
+    assert f"wrote {out / 'metrics_last.json'}" in stdout
+    _strict_json((out / "metrics_last.json").read_text())
+
+
+def test_outputs_are_strict_json(mono_run: dict) -> None:
+    """Item 8: NaN used to be written as a bare NaN (not JSON); the writers now refuse or write null."""
+    _strict_json((mono_run["out"] / "metrics.json").read_text())
+    for line in (mono_run["out"] / "log.jsonl").read_text().splitlines():
+        _strict_json(line)
+    buffer = io.StringIO()
+    logger = train_ms2.Logger.__new__(train_ms2.Logger)
+    logger.active, logger.file, logger.writer = True, buffer, None
+    logger.log("train", 1, {"loss": math.nan})
+    assert _strict_json(buffer.getvalue())["loss"] is None
+
+
+def test_non_finite_weights_end_the_run(mono_run: dict, tmp_path: Path) -> None:
+    """Item 8. Before, --weight-decay inf was accepted and the run exited 0 with 211 of 226 tensors non-finite."""
+    net = torch.nn.Linear(2, 2)
+    with torch.no_grad():
+        net.weight[0, 0] = math.nan
+    with pytest.raises(FloatingPointError, match=r"1 of 2 weight tensors are non-finite after step 7 \(epoch 3\)"):
+        train_ms2._check_finite_weights(net, 7, 2)
+    with pytest.raises(FloatingPointError, match="step"):  # an lr that blows the weights up: stops, naming the step
+        train_ms2.main(common(mono_run["root"], tmp_path / "nan", "--no-distill", "--lr", "1e30"))
+    assert not (tmp_path / "nan" / "student.pt").exists()
+
+
+def test_full_disk_says_so_and_leaves_no_tmp(tmp_path: Path, monkeypatch) -> None:
+    target = tmp_path / "last.pt"
+    target.write_bytes(b"previous")
+
+    def full(obj, file):
+        file.write(b"partial")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(train_ms2.torch, "save", full)
+    with pytest.raises(OSError, match=f"no space left on device while writing {target}"):
+        train_ms2._atomic_save({"x": 1}, target)
+    assert target.read_bytes() == b"previous" and not list(tmp_path.glob("*.tmp"))
+
+
+def test_more_clear_errors(mono_run: dict, tmp_path: Path) -> None:
+    """The errors list: each used to be accepted (and fail later, or give NaN) or to fail deep inside a library."""
+    root = str(mono_run["root"])
+    base = common(mono_run["root"], tmp_path / "o")
+    for flags, message in (
+        (["--weight-decay", "inf"], "--weight-decay must be a finite number"),
+        (["--temperature", "1e-45"], "--temperature must be a finite number >= 0.0001"),
+        (["--lambda-map", "0", "--lambda-cos", "0", "--lambda-kl", "0"], "leave no alignment term"),
+        (["--backbone", "resnet50"], "--backbone resnet50: not a timm ViT"),
+        (["--backbone", "vit_no_such_model"], "--backbone vit_no_such_model: not a timm model"),
+        (["--encoder-kwargs", '{"embed_dimm": 8}'], "embed_dimm"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            train_ms2.main([*base, *flags])
+    with pytest.raises(SystemExit), contextlib.redirect_stderr(io.StringIO()) as err:
+        train_ms2.main([*base, "--encoder-kwargs", "{embed_dim: 8}"])
+    assert "--encoder-kwargs: not valid JSON" in err.getvalue()
+    # --output-dir a file, or not writable
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    with pytest.raises(ValueError, match="is a file, not a folder"):
+        train_ms2.main([*base, "--output-dir", str(a_file)])
+    if os.geteuid() != 0:  # root writes anywhere
+        locked = tmp_path / "locked"
+        locked.mkdir(mode=0o500)
+        with pytest.raises(ValueError, match="is not writable"):
+            train_ms2.main([*base, "--output-dir", str(locked)])
+    # a checkpoint of the right format without some keys
+    ckpt = torch.load(mono_run["out"] / "last.pt", map_location="cpu", weights_only=True)
+    del ckpt["optimizer"], ckpt["rng"]
+    damaged = tmp_path / "damaged.pt"
+    torch.save(ckpt, damaged)
+    with pytest.raises(ValueError, match=r"without \['optimizer', 'rng'\]"):
+        train_ms2.main(["--resume", str(damaged), "--data-root", root])
+    # a val split without any valid ground-truth pixel fails at start, naming the split
+    blank = tmp_path / "blank"
+    shutil.copytree(mono_run["root"], blank)
+    val_sequences = (blank / "val_list.txt").read_text().split()
+    for sequence in val_sequences:
+        for png in (blank / "proj_depth" / sequence).rglob("*.png"):
+            cv2.imwrite(str(png), np.zeros(cv2.imread(str(png), cv2.IMREAD_UNCHANGED).shape, np.uint16))
+    with pytest.raises(ValueError, match="the val split .* has no valid ground-truth pixel"):
+        train_ms2.main(common(blank, tmp_path / "o2"))

@@ -456,6 +456,10 @@ def correlation_loss(
     ``normalize=False`` is the equation as printed. The result does not depend on which input is the student
     (the loss is symmetric); gradients flow to both (detach the teacher, or give it no grad, to train the student only).
 
+    float32 results are within ~1e-7 relative of the float64 equation whatever the scale ratio of the two maps
+    (tested from 1e-6 to 1e6) and over the whole float32 range (no over/underflow); only an exactly zero map is the
+    zero special case; NaN/Inf in a sample's maps give a non-finite value. Double backward is supported.
+
     Args:
         student: thermal feature maps.
         teacher: RGB feature maps, same shape.
