@@ -75,8 +75,10 @@ from thermo_distill.supervision import HierarchicalSupervision  # noqa: E402
 __all__ = [
     "CHECKPOINT_FORMAT",
     "SYNTHETIC_CONFIG",
+    "SYNTHETIC_TEACHER_CACHE",
     "TEST_SPLITS",
     "build_parser",
+    "format_comparison",
     "format_table",
     "load_checkpoint",
     "main",
@@ -124,6 +126,8 @@ SYNTHETIC_CONFIG: dict[str, Any] = {
 # The synthetic tree --synthetic writes (frames per sequence; the reader keeps every 3rd val, every 10th test frame).
 SYNTHETIC_FRAMES = {"train": 40, "val": 12, "test_day": 40, "test_night": 40, "test_rainy": 40}
 SYNTHETIC_MARKER = "synthetic_ms2.json"
+# Where --synthetic caches its pretrained RGB teacher (examples/pretrain_teacher.py), one folder per configuration.
+SYNTHETIC_TEACHER_CACHE = Path("runs") / "synthetic_teacher"
 
 # Flags a resumed run or an evaluated checkpoint restores when they are not given again.
 _RESTORED = (
@@ -182,6 +186,25 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="write a synthetic MS^2 tree (under --data-root, else a temporary folder) and pick a CPU-sized "
         "configuration that explicit flags override",
+    )
+    g.add_argument(
+        "--teacher-cache",
+        type=Path,
+        default=None,
+        help="--synthetic: folder of the pretrained synthetic RGB teacher, one subfolder per configuration "
+        "[runs/synthetic_teacher]",
+    )
+    g.add_argument(
+        "--rebuild-teacher",
+        action="store_true",
+        default=None,
+        help="--synthetic: pretrain the synthetic RGB teacher again even when the cache holds it",
+    )
+    g.add_argument(
+        "--no-comparison",
+        action="store_true",
+        default=None,
+        help="--synthetic: skip the second run, the same network from the same initialization without the teacher",
     )
     g.add_argument("--depth-folder", default=None, help="ground-truth folder under proj_depth/<seq>/thr/")
     g.add_argument("--img-size", type=int, nargs=2, default=None, metavar=("H", "W"), help="input size [256 640]")
@@ -291,6 +314,8 @@ _PLAIN_DEFAULTS: dict[str, Any] = {
     "no_map": False,
     "no_latent": False,
     "median_scaling": False,
+    "rebuild_teacher": False,
+    "no_comparison": False,
     "eval_only": False,
     "profile": False,
 }
@@ -558,6 +583,44 @@ def prepare_synthetic(args: argparse.Namespace, rt: Runtime) -> tuple[Path, temp
             print(f"synthetic MS^2 tree: wrote {frames} frames to {root} in {time.perf_counter() - start:.1f} s")
     rt.barrier()
     return root, temp
+
+
+def synthetic_teacher(args: argparse.Namespace, rt: Runtime) -> Path | None:
+    """--synthetic: give both encoders the pretrained synthetic RGB teacher, as the paper starts both from DINOv3.
+
+    With neither --weights, --teacher-weights nor --pretrained, the teacher of ``examples/pretrain_teacher.py`` for
+    this encoder and input size is taken from ``--teacher-cache`` (pretrained there on first use, or again with
+    --rebuild-teacher) and becomes --weights and --teacher-weights. A given --teacher-weights alone also becomes
+    --weights. A teacher of another architecture than the student (--teacher-backbone / --teacher-kwargs) cannot
+    initialize it: nothing is pretrained then, and the random-weights warning says what is random.
+    Sets ``args.weights`` / ``args.teacher_weights``; returns the teacher file or None.
+    """
+    import pretrain_teacher
+
+    if args.pretrained:
+        return None
+    if args.teacher_weights is not None:
+        if args.weights is None:
+            args.weights = Path(args.teacher_weights)
+            rt.print(f"--synthetic: the student encoder starts from --teacher-weights {args.teacher_weights} too")
+        return Path(args.teacher_weights)
+    if args.weights is not None:
+        return None
+    config = model_config(args)
+    same = args.teacher_backbone == config.encoder and args.teacher_kwargs in (None, dict(config.encoder_kwargs))
+    if not same:
+        rt.print("--synthetic: the teacher's architecture differs from the student's: no synthetic teacher pretrained")
+        return None
+    teacher = pretrain_teacher.TeacherConfig(
+        backbone=config.encoder, encoder_kwargs=dict(config.encoder_kwargs), img_size=tuple(args.img_size)
+    )
+    cache = Path(args.teacher_cache) if args.teacher_cache is not None else SYNTHETIC_TEACHER_CACHE
+    path = None
+    if rt.main:
+        path, _ = pretrain_teacher.cached_teacher(teacher, cache, rebuild=bool(args.rebuild_teacher), log=rt.print)
+    path = Path(rt.broadcast(str(path) if path is not None else None))
+    args.weights = args.teacher_weights = path
+    return path
 
 
 def make_dataset(args: argparse.Namespace, root: Path, split: str, *, train: bool, with_rgb: bool) -> MS2Dataset:
@@ -1053,12 +1116,17 @@ def _main(parsed: argparse.Namespace, rt: Runtime) -> int:
                 f"{config.encoder} {config.encoder_kwargs}, decoder dims {list(config.crf_dims)}"
             )
         root, temp = prepare_synthetic(args, rt)
+        if not args.eval_only and ckpt is None:
+            synthetic_teacher(args, rt)
     else:
         root, temp = Path(args.data_root), None
     try:
         if args.eval_only:
             return _eval_only(args, rt, ckpt, root)
-        return _train(args, rt, ckpt, root)
+        code = _train(args, rt, ckpt, root)
+        if args.synthetic and not args.no_distill and not args.no_comparison and ckpt is None:
+            _compare_without_teacher(args, rt, root)
+        return code
     finally:
         rt.barrier()
         if temp is not None:
@@ -1124,6 +1192,55 @@ def _report(
         verdict = f"{base / ours:.1f}x lower" if ours < base else "NOT below it"
         print(f"\navg test AbsRel {ours:.3f} vs {base:.3f} for the mean-depth predictor ({verdict})", flush=True)
     print(f"wrote {output_dir / 'metrics.json'}", flush=True)
+
+
+def _compare_without_teacher(args: argparse.Namespace, rt: Runtime, root: Path) -> None:
+    """--synthetic: train the same network from the same initialization (same seed, weights, batches) without the
+    teacher (paper Table 3's MSCRF + DINOv3 row) into ``<output-dir>/no_teacher`` and print both side by side."""
+    base = argparse.Namespace(**vars(args))
+    base.no_distill = True
+    base.output_dir = Path(args.output_dir) / "no_teacher"
+    rt.print(f"\n--synthetic comparison: the same network and initialization without the teacher -> {base.output_dir}")
+    if rt.main:
+        base.output_dir.mkdir(parents=True, exist_ok=True)
+    rt.barrier()
+    seed_everything(base.seed)
+    _train(base, rt, None, root)
+    if rt.main:
+        ours = json.loads((Path(args.output_dir) / "metrics.json").read_text())
+        theirs = json.loads((base.output_dir / "metrics.json").read_text())
+        mode = args.mode.capitalize()
+        print(
+            "\n" + format_comparison(ours, theirs, f"RGB-HS ({mode})", f"no teacher ({mode})"),
+            flush=True,
+        )
+
+
+def format_comparison(
+    ours: Mapping[str, Mapping[str, float]], base: Mapping[str, Mapping[str, float]], name: str, base_name: str
+) -> str:
+    """Two runs side by side per test set (AbsRel, RMSE, d<1.25) and their difference (ours - base).
+
+    Example:
+        >>> a = {s: dict(abs_rel=0.10, rmse=3.0, delta1=0.90) for s in ("test_day", "test_night", "test_rainy", "avg")}
+        >>> b = {s: dict(abs_rel=0.12, rmse=3.5, delta1=0.88) for s in a}
+        >>> print(format_comparison(a, b, "RGB-HS", "MSCRF").splitlines()[3])
+        Day        0.100   3.000  0.900 |   0.120   3.500  0.880 |  -0.020  -0.500 +0.020
+    """
+    cols = (("abs_rel", "AbsRel", 7), ("rmse", "RMSE", 7), ("delta1", "d<1.25", 6))
+    block = " ".join(f"{label:>{w}}" for _, label, w in cols)
+    lines = [
+        f"{name} vs {base_name} (difference = first - second; lower AbsRel/RMSE and higher d<1.25 are better)",
+        f"{'':<8} {name[:22]:<22} | {base_name[:22]:<22} | difference",
+        f"{'TestSet':<8} {block} | {block} | {block}",
+    ]
+    for split, label in [*TEST_SPLITS, ("avg", "Avg")]:
+        a, b = ours[split], base[split]
+        left = " ".join(f"{a[k]:>{w}.3f}" for k, _, w in cols)
+        right = " ".join(f"{b[k]:>{w}.3f}" for k, _, w in cols)
+        diff = " ".join(f"{a[k] - b[k]:>+{w}.3f}" for k, _, w in cols)
+        lines.append(f"{label:<8} {left} | {right} | {diff}")
+    return "\n".join(lines)
 
 
 def _random_init_warning(args: argparse.Namespace, rt: Runtime) -> None:
