@@ -50,7 +50,7 @@ import pretrain_teacher  # noqa: E402
 import train_ms2  # noqa: E402
 from mscrf import build_mscrf, load_encoder_weights  # noqa: E402
 
-__all__ = ["CONDITIONS", "FRACTION_CONDITIONS", "linear_cka", "main", "report", "run_study"]
+__all__ = ["CONDITIONS", "FRACTION_CONDITIONS", "linear_cka", "main", "merge_results", "report", "run_study"]
 
 # name -> (description, encoder init, train_ms2 flags)
 CONDITIONS: dict[str, tuple[str, str, tuple[str, ...]]] = {
@@ -283,8 +283,7 @@ def run_study(protocol: Mapping[str, Any], out: Path, *, teacher: Path | None = 
             continue
         root = out / f"tree_seed{seed}"
         base_args = _args(root, protocol, seed, ("--no-distill",), teacher)
-        train_ms2.SYNTHETIC_FRAMES.update(protocol["frames"])  # the tree's frame counts are part of the protocol
-        train_ms2.prepare_synthetic(base_args, rt)
+        train_ms2.prepare_synthetic(base_args, rt, frames=protocol["frames"])
         tests = _load_tests(base_args, root, rt)
         train_ms2.seed_everything(seed)
         init_model = build_mscrf(train_ms2.model_config(base_args))
@@ -319,6 +318,25 @@ def run_study(protocol: Mapping[str, Any], out: Path, *, teacher: Path | None = 
             )
     _save(path, data)
     return path
+
+
+def merge_results(out: Path, sources: Sequence[Path]) -> None:
+    """Copy the runs (and the before-training alignment) of other study folders into ``out/results.json``.
+
+    The protocols must agree on everything but the seeds; the merged protocol lists the union of the seeds.
+    """
+    path = out / "results.json"
+    data = json.loads(path.read_text())
+    for source in sources:
+        other = json.loads((Path(source) / "results.json").read_text())
+        mine = {k: v for k, v in data["protocol"].items() if k != "seeds"}
+        theirs = {k: v for k, v in other["protocol"].items() if k != "seeds"}
+        if mine != theirs:
+            raise ValueError(f"{source}: another protocol than {path} (beyond the seeds); not merged")
+        data["runs"].update(other["runs"])
+        data["init"].update(other["init"])
+        data["protocol"]["seeds"] = sorted(set(data["protocol"]["seeds"]) | set(other["protocol"]["seeds"]))
+    _save(path, data)
 
 
 # ------------------------------------------------------------------------------------------------ the report
@@ -508,7 +526,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--img-size", type=int, nargs=2, default=None, metavar=("H", "W"))
     p.add_argument("--frames", type=json.loads, default=None, help="JSON frames per split of the synthetic trees")
     p.add_argument("--teacher", type=Path, default=None, help="an existing teacher file (else the cached one)")
+    p.add_argument(
+        "--merge-from",
+        type=Path,
+        nargs="+",
+        default=None,
+        help="copy the runs of other --out folders (same protocol but their seeds, e.g. one process a seed) into "
+        "this one's results.json, then report",
+    )
     a = p.parse_args(argv)
+    if a.merge_from:
+        merge_results(a.out, a.merge_from)
+        a.report = True
     if a.report:
         text = report(json.loads((a.out / "results.json").read_text()), a.out)
         print(text)

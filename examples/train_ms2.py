@@ -541,8 +541,13 @@ def _to_tuple(value: Any) -> Any:
 # ======================================================================================================================
 # data
 # ======================================================================================================================
-def prepare_synthetic(args: argparse.Namespace, rt: Runtime) -> tuple[Path, tempfile.TemporaryDirectory | None]:
-    """Write the synthetic tree (rank 0) under --data-root or a temporary folder, or reuse an identical one."""
+def prepare_synthetic(
+    args: argparse.Namespace, rt: Runtime, frames: Mapping[str, int] | None = None
+) -> tuple[Path, tempfile.TemporaryDirectory | None]:
+    """Write the synthetic tree (rank 0) under --data-root or a temporary folder, or reuse an identical one.
+
+    ``frames``: frames per sequence by split (default ``SYNTHETIC_FRAMES``).
+    """
     from synthetic_ms2 import write_synthetic_ms2
 
     temp: tempfile.TemporaryDirectory | None = None
@@ -557,7 +562,7 @@ def prepare_synthetic(args: argparse.Namespace, rt: Runtime) -> tuple[Path, temp
         "seed": int(args.seed),
         "thermal_size": [h, w],
         "rgb_size": [h, int(round(w * 1.2))],  # RGB is resized to the thermal size by the reader anyway
-        "frames_per_seq": dict(SYNTHETIC_FRAMES),
+        "frames_per_seq": dict(SYNTHETIC_FRAMES if frames is None else frames),
     }
     if rt.main:
         marker = root / SYNTHETIC_MARKER
@@ -579,8 +584,8 @@ def prepare_synthetic(args: argparse.Namespace, rt: Runtime) -> tuple[Path, temp
                 frames_per_seq=spec["frames_per_seq"],
             )
             marker.write_text(json.dumps(spec, indent=1))
-            frames = sum(spec["frames_per_seq"][s] * (8 if s == "train" else 3) for s in SYNTHETIC_FRAMES)
-            print(f"synthetic MS^2 tree: wrote {frames} frames to {root} in {time.perf_counter() - start:.1f} s")
+            written = sum(n * (8 if s == "train" else 3) for s, n in spec["frames_per_seq"].items())
+            print(f"synthetic MS^2 tree: wrote {written} frames to {root} in {time.perf_counter() - start:.1f} s")
     rt.barrier()
     return root, temp
 
@@ -606,14 +611,10 @@ def synthetic_teacher(args: argparse.Namespace, rt: Runtime) -> Path | None:
         return Path(args.teacher_weights)
     if args.weights is not None:
         return None
-    config = model_config(args)
-    same = args.teacher_backbone == config.encoder and args.teacher_kwargs in (None, dict(config.encoder_kwargs))
-    if not same:
+    teacher = synthetic_teacher_config(args)
+    if teacher is None:
         rt.print("--synthetic: the teacher's architecture differs from the student's: no synthetic teacher pretrained")
         return None
-    teacher = pretrain_teacher.TeacherConfig(
-        backbone=config.encoder, encoder_kwargs=dict(config.encoder_kwargs), img_size=tuple(args.img_size)
-    )
     cache = Path(args.teacher_cache) if args.teacher_cache is not None else SYNTHETIC_TEACHER_CACHE
     path = None
     if rt.main:
@@ -621,6 +622,19 @@ def synthetic_teacher(args: argparse.Namespace, rt: Runtime) -> Path | None:
     path = Path(rt.broadcast(str(path) if path is not None else None))
     args.weights = args.teacher_weights = path
     return path
+
+
+def synthetic_teacher_config(args: argparse.Namespace) -> Any:
+    """The ``pretrain_teacher.TeacherConfig`` of the synthetic teacher for this run's student encoder and input size
+    (its defaults otherwise), or None when the teacher's architecture is not the student's."""
+    import pretrain_teacher
+
+    config = model_config(args)
+    if args.teacher_backbone != config.encoder or args.teacher_kwargs not in (None, dict(config.encoder_kwargs)):
+        return None
+    return pretrain_teacher.TeacherConfig(
+        backbone=config.encoder, encoder_kwargs=dict(config.encoder_kwargs), img_size=tuple(args.img_size)
+    )
 
 
 def make_dataset(args: argparse.Namespace, root: Path, split: str, *, train: bool, with_rgb: bool) -> MS2Dataset:
