@@ -17,7 +17,7 @@ per student block, the linear CKA and cosine between student (thermal) and teach
 and the RGB confidence per test set. Results go to ``<out>/results.json`` run by run (a rerun skips the runs already
 there), then ``<out>/tables.md`` and ``<out>/absrel.png``.
 
-    python benchmarks/proxy_study.py --out runs/proxy_study            # the study (resumable; ~35 min, 2 cores)
+    python benchmarks/proxy_study.py --out runs/proxy_study            # the study (resumable; 36 runs, 57 min measured)
     python benchmarks/proxy_study.py --out runs/proxy_study --report   # tables and figure from results.json
 """
 

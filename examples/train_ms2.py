@@ -5,7 +5,9 @@ decoder); the frozen RGB teacher is a timm ViT of the same family, and ``Hierarc
 student block with the teacher on the paired RGB image (paper Sec. 3). ``--no-distill`` trains the MSCRF + DINOv3
 baseline (paper Table 3). Protocol, defaults and every choice: ``docs/ms2.md``.
 
-Quick start (no dataset needed; 2 CPU cores, a few minutes, random weights)::
+Quick start (no dataset needed; 2 CPU cores, minutes): both encoders start from a synthetic RGB teacher
+(``examples/pretrain_teacher.py``, pretrained on first use and cached in ``runs/synthetic_teacher``), and a second
+run of the same network without the teacher is printed beside RGB-HS::
 
     python examples/train_ms2.py --synthetic                  # RGB-HS (Mono) on a synthetic MS^2 tree
     python examples/train_ms2.py --synthetic --mode stereo    # RGB-HS (Stereo)
