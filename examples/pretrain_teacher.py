@@ -201,9 +201,14 @@ def pretrain_teacher(
     ``output.with_suffix('.json')``. Seeded: the same config gives the same file (on the same machine and threads).
 
     Returns the sidecar's content: ``{"config", "key", "quality": {day|night|rain: {abs_rel, rmse, delta1}},
-    "train_loss": [first, last], "seconds": {...}}``.
+    "train_loss": [first, last], "seconds": {...}}``. The caller's global torch RNG is left as it was (the teacher
+    seeds its own), so a run that pretrains its teacher first initializes its student as a run that reuses it.
     """
-    output = Path(output)
+    with torch.random.fork_rng(devices=[]):
+        return _pretrain(config, Path(output), log)
+
+
+def _pretrain(config: TeacherConfig, output: Path, log: Callable[..., None]) -> dict[str, Any]:
     start = time.perf_counter()
     rgb, depth, conditions = render_corpus(config, config.num_images, _CORPUS_TAG)
     held_out = {

@@ -60,7 +60,12 @@ def test_teacher_sidecar_reports_quality_per_condition(tiny_teacher: dict) -> No
 
 def test_teacher_is_seeded(tiny_teacher: dict, tmp_path: Path) -> None:
     again = tmp_path / "again.pt"
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
     pretrain_teacher.pretrain_teacher(pretrain_teacher.TeacherConfig(**TINY), again, log=lambda *a: None)
+    # The caller's RNG is untouched: a --synthetic run that pretrains first initializes its student (and the
+    # no-teacher comparison) exactly as a run that finds the teacher cached.
+    assert torch.equal(torch.get_rng_state(), before)
     a = torch.load(tiny_teacher["path"], weights_only=True)
     b = torch.load(again, weights_only=True)
     assert all(torch.equal(a[k], b[k]) for k in a)
