@@ -681,15 +681,16 @@ def luminance_confidence(rgb: Tensor, *, max_value: float = 255.0, contrast_norm
     if rgb.numel() == 0:
         raise ValueError(f"rgb must be non-empty, got shape {tuple(rgb.shape)}")
     if _has_data(rgb):
-        low, high = torch.aminmax(rgb.detach())
+        # One host transfer for both bounds (each tensor comparison below would be a device sync of its own).
+        low, high = (float(v) for v in torch.stack(torch.aminmax(rgb.detach())).tolist())
         if low < 0:
             raise ValueError(
-                f"rgb must hold raw intensities in [0, {max_value}], got a minimum of {low.item():.4g}; "
+                f"rgb must hold raw intensities in [0, {max_value}], got a minimum of {low:.4g}; "
                 "undo mean/std normalization first"
             )
         if high > max_value * (1 + 1e-3):
             raise ValueError(
-                f"rgb must hold raw intensities in [0, {max_value}], got a maximum of {high.item():.4g}; "
+                f"rgb must hold raw intensities in [0, {max_value}], got a maximum of {high:.4g}; "
                 "pass the right max_value (255 for 8-bit images, 1.0 for images in [0, 1])"
             )
         if max_value > _UNIT_RANGE_MAX and high < _UNIT_RANGE_MAX and rgb.is_floating_point():
@@ -697,7 +698,7 @@ def luminance_confidence(rgb: Tensor, *, max_value: float = 255.0, contrast_norm
             # images in [0, 1] (fractional values) that would be scored ~0.002 and switch distillation off.
             if bool((rgb.detach() != rgb.detach().round()).any()):
                 raise ValueError(
-                    f"rgb looks like images in [0, 1] (maximum {high.item():.4g}, fractional values) but "
+                    f"rgb looks like images in [0, 1] (maximum {high:.4g}, fractional values) but "
                     f"max_value={max_value}: they would be scored as nearly black (confidence ~0) and switch the "
                     "distillation off; pass max_value=1.0 (or scale the images to [0, 255])"
                 )
