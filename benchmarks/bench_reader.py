@@ -6,10 +6,15 @@ it, and eval without RGB, as the evaluation reads it), interleaved item by item 
 
 - ``reference``: the previous reader, kept here as ``reference_item`` (Pillow decoding, float64 arithmetic, the RGB
   resized from float64 with antialiasing, augmentation as a second resize and crop, ``torch.quantile``);
-- ``reader``: ``MS2Dataset`` (``preprocess="worker"``, network-ready items);
+- ``reader``: ``MS2Dataset`` (``preprocess="worker"``, network-ready items), with each PNG decoder: ``opencv``
+  (the ``examples`` extra) and ``wuffs`` (``pywuffs``, the ``fast-png`` extra; its rows are left out when it is not
+  installed);
 - ``worker``: ``MS2Dataset(preprocess="device")``, the part the DataLoader workers run when ``--preprocess device``
-  leaves the percentile clip, the normalization and the confidence to the training device;
-- ``decode``: the same PNGs decoded with OpenCV and nothing else (the floor of any reader of these files).
+  leaves the percentile clip, the normalization and the confidence to the training device (each decoder);
+- ``decode``: the same PNGs read and decoded by that decoder and nothing else (the floor of a reader of these
+  files with that decoder).
+
+A reader's ratio to the decode floor is taken against its own decoder's floor.
 
 One thread for torch and OpenCV (a DataLoader worker is one process on one core). Times are CPU time of the
 process (user + system), so other load on the machine inflates them little. Printed: median CPU ms per item,
@@ -125,9 +130,15 @@ def _reference_augment(dataset: MS2Dataset, thermal: dict, rgb: dict, depth: tor
     return thermal, rgb, geometric(depth, nearest=True), zoomed[1] / W
 
 
-def decode_only(dataset: MS2Dataset, index: int) -> None:
+def decode_only(dataset: MS2Dataset, index: int, decoder: str) -> None:
+    """Read and decode the item's PNGs, nothing else (no header check, no size check)."""
     for path in dataset.paths(index).values():
-        if cv2.imread(str(path), cv2.IMREAD_UNCHANGED) is None:
+        data = path.read_bytes()
+        if decoder == "wuffs":
+            array, error = ms2._wuffs_decode(data, data[25])  # the IHDR colour type
+        else:
+            array = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        if array is None:
             raise RuntimeError(f"cannot decode {path}")
 
 
@@ -222,50 +233,68 @@ def main(argv: list[str] | None = None) -> int:
         ("eval mono, no RGB", dict(augment=False, stereo=False, with_rgb=False)),
         ("eval stereo, no RGB", dict(augment=False, stereo=True, with_rgb=False)),
     ]
+    decoders = ["opencv"] + (["wuffs"] if ms2._wuffs_module() is not None else [])
+    print(f"PNG decoders: {', '.join(decoders)}" + ("" if "wuffs" in decoders else " (pywuffs is not installed)"))
     rows, differences = [], {}
     for name, options in cases:
         datasets = {
-            "reader": MS2Dataset(root, "train", img_size=(256, 640), seed=0, **options),
-            "device": MS2Dataset(root, "train", img_size=(256, 640), seed=0, preprocess="device", **options),
+            (kind, decoder): MS2Dataset(
+                root, "train", img_size=(256, 640), seed=0, preprocess=preprocess, png_decoder=decoder, **options
+            )
+            for kind, preprocess in (("reader", "worker"), ("worker", "device"))
+            for decoder in decoders
         }
-        reader = datasets["reader"]
+        reader = datasets["reader", "opencv"]
         indices = [i % len(reader) for i in range(args.items)] * args.rounds
-        times = measure(
-            {
-                "reference": lambda i, d=reader: reference_item(d, i),
-                "reader": lambda i, d=reader: d[i],
-                "worker": lambda i, d=datasets["device"]: d[i],
-                "decode": lambda i, d=reader: decode_only(d, i),
-            },
-            indices,
+        variants: dict[str, Callable[[int], object]] = {"reference": lambda i, d=reader: reference_item(d, i)}
+        for decoder in decoders:
+            variants[f"reader {decoder}"] = datasets["reader", decoder].__getitem__
+            variants[f"worker {decoder}"] = datasets["worker", decoder].__getitem__
+            variants[f"decode {decoder}"] = lambda i, d=reader, c=decoder: decode_only(d, i, c)
+        times = measure(variants, indices)
+        for decoder in decoders:
+            rows.append((name, decoder, {key: statistics.median(values) for key, values in times.items()}, times))
+        best = decoders[-1]
+        differences[name] = parity(
+            {"reader": datasets["reader", best], "device": datasets["worker", best]}, sorted(set(indices))[:6]
         )
-        medians = {key: statistics.median(values) for key, values in times.items()}
-        rows.append((name, medians, {key: _ratio(times, key, "decode") for key in times}, times))
-        differences[name] = parity(datasets, sorted(set(indices))[:6])
 
     print()
-    print("median CPU ms per item (one worker process on one core):")
+    print("median CPU ms per item (one worker process on one core); ratios are medians of per-item ratios:")
     print(
-        "| case | reference | reader | worker (--preprocess device) | decode | reader / decode "
-        "| worker / decode | reference / decode | reference / reader | reader items/s | workers for 100 / 300 items/s |"
+        "| case | decoder | reference | reader | worker (--preprocess device) | decode | reader / decode "
+        "| worker / decode | reference / reader | reader items/s | workers for 100 / 300 items/s |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for name, medians, to_decode, times in rows:
-        rate = 1.0 / medians["reader"]
+    goals: dict[str, dict[str, bool]] = {decoder: {} for decoder in decoders}
+    for name, decoder, medians, times in rows:
+        reader, worker, decode = (f"{kind} {decoder}" for kind in ("reader", "worker", "decode"))
+        ratios = {
+            "floor": _ratio(times, reader, decode),
+            "device": _ratio(times, worker, decode),
+            "speedup": _ratio(times, "reference", reader),
+        }
+        met = goals[decoder]
+        if "no RGB" not in name:  # the issue's floor goal: train/eval x mono/stereo with RGB
+            met["floor"] = met.get("floor", True) and ratios["floor"] <= FLOOR_GOAL
+        met["device"] = met.get("device", True) and ratios["device"] <= DEVICE_GOAL
+        met["speedup"] = met.get("speedup", True) and ratios["speedup"] >= SPEEDUP_GOAL
+        rate = 1.0 / medians[reader]
         print(
-            f"| {name} | {medians['reference'] * 1e3:.1f} | {medians['reader'] * 1e3:.1f} | "
-            f"{medians['worker'] * 1e3:.1f} | {medians['decode'] * 1e3:.1f} | {to_decode['reader']:.2f} | "
-            f"{to_decode['worker']:.2f} | {to_decode['reference']:.2f} | {_ratio(times, 'reference', 'reader'):.2f}x | "
-            f"{rate:.0f} | "
+            f"| {name} | {decoder} | {medians['reference'] * 1e3:.1f} | {medians[reader] * 1e3:.1f} | "
+            f"{medians[worker] * 1e3:.1f} | {medians[decode] * 1e3:.1f} | {ratios['floor']:.2f} | "
+            f"{ratios['device']:.2f} | {ratios['speedup']:.2f}x | {rate:.0f} | "
             f"{math.ceil(100 / rate)} / {math.ceil(300 / rate)} |"
         )
     print()
-    met = all(r[2]["reader"] <= FLOOR_GOAL for r in rows[:4])
-    print(f"goal reader / decode <= {FLOOR_GOAL} (train/eval, mono/stereo, with RGB): {'met' if met else 'NOT met'}")
-    met = all(r[2]["worker"] <= DEVICE_GOAL for r in rows)
-    print(f"goal worker / decode <= {DEVICE_GOAL}: {'met' if met else 'NOT met'}")
-    met = all(_ratio(r[3], "reference", "reader") >= SPEEDUP_GOAL for r in rows)
-    print(f"goal reference / reader >= {SPEEDUP_GOAL}: {'met' if met else 'NOT met'}")
+    for decoder in decoders:
+        met = goals[decoder]
+        print(
+            f"{decoder}: reader / decode <= {FLOOR_GOAL} (with RGB) {'met' if met['floor'] else 'NOT met'}; "
+            f"worker / decode <= {DEVICE_GOAL} {'met' if met['device'] else 'NOT met'}; "
+            f"reference / reader >= {SPEEDUP_GOAL} {'met' if met['speedup'] else 'NOT met'}"
+        )
+    print(f"differences below: the reader with {decoders[-1]} (the arrays decoded are the same with either)")
     print()
     print("largest differences over 6 items (normalized units unless said otherwise):")
     for name, worst in differences.items():

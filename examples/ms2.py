@@ -17,14 +17,16 @@ min-max to [0, 1] -> ``(x - 0.45) / 0.225`` -> the channel repeated to 3. The le
 ``img_size``, is normalized with ImageNet mean/std for the DINOv3 teacher; the luminance confidence of the paper
 (Eq. 8-11) is computed from the same resized image before normalization.
 
-The reader is written for speed (a GPU step wants 100-300 items/s): PNGs decoded by OpenCV, float32 arithmetic, the
-zoom/crop of the augmentation folded into the one resize of each image (thermal bilinear, RGB antialiased bilinear
-from uint8, depth nearest), percentiles by a histogram select, fused normalization. With ``preprocess="device"`` the
+The reader is written for speed (a GPU step wants 100-300 items/s): PNGs decoded by wuffs when ``pywuffs`` is
+installed (``pip install 'thermo-distill[fast-png]'``, about half OpenCV's decoding time), else by OpenCV, the same
+arrays either way (``resolve_png_decoder``); float32 arithmetic, the zoom/crop of the augmentation folded into the
+one resize of each image (thermal bilinear, RGB antialiased bilinear from uint8, depth nearest), percentiles by a
+histogram select, fused normalization. With ``preprocess="device"`` the
 workers only decode and resample, and ``preprocess_batch`` does the percentile clip, the normalization and the
 confidence batched on the training device. ``benchmarks/bench_reader.py`` measures it against the previous float64
 pipeline (kept there as the reference); ``docs/ms2.md`` gives the differences.
 
-Needs numpy, torch and OpenCV (``opencv-python-headless``, in the ``examples`` extra).
+Needs numpy, torch and OpenCV (``opencv-python-headless``, in the ``examples`` extra); ``pywuffs`` is optional.
 
 Example:
     >>> import tempfile
@@ -40,6 +42,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -64,6 +67,7 @@ __all__ = [
     "THERMAL_MEAN",
     "THERMAL_STD",
     "MS2Dataset",
+    "PNG_DECODERS",
     "PREPROCESS_CHOICES",
     "adjust_thermal",
     "calib_baseline_fx",
@@ -77,6 +81,7 @@ __all__ = [
     "read_calib",
     "read_png",
     "read_png_size",
+    "resolve_png_decoder",
     "read_split_file",
     "resize_bilinear",
     "resize_nearest",
@@ -102,6 +107,7 @@ CONTRAST_RANGE = (0.5, 1.5)
 
 # "worker": items are network-ready; "device": items hold resampled raw images for preprocess_batch.
 PREPROCESS_CHOICES = ("worker", "device")
+PNG_DECODERS = ("auto", "wuffs", "opencv")  # see resolve_png_decoder
 _LUMA = (0.2126, 0.7152, 0.0722)  # Eq. 8's weights of R, G, B
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -281,8 +287,72 @@ def _png_header(data: bytes, path: Path) -> tuple[int, int, int, int]:
     return data[24], data[25], height, width
 
 
-def _decode_png(path: Path, kind: str, *, header_only: bool = False) -> tuple[np.ndarray | None, tuple[int, int]]:
-    """Check an MS^2 PNG's header and decode it with OpenCV: ``(array, (H, W))``; RGB comes in OpenCV's BGR order.
+def resolve_png_decoder(decoder: str = "auto") -> str:
+    """The PNG decoder that ``decoder`` names: ``"wuffs"`` or ``"opencv"``; ``"auto"`` is wuffs when ``pywuffs``
+    is installed (the ``fast-png`` extra), else OpenCV.
+
+    Both decode losslessly, so the arrays are the same bit for bit (tested); wuffs (Google's memory-safe decoder,
+    with its checksum checks turned on here) takes about half OpenCV's time on the MS^2 files
+    (``benchmarks/bench_reader.py``).
+
+    Raises:
+        ValueError: an unknown name, or ``"wuffs"`` without ``pywuffs`` installed.
+    """
+    if decoder not in PNG_DECODERS:
+        raise ValueError(f"png decoder must be one of {PNG_DECODERS}, got {decoder!r}")
+    if decoder == "opencv":
+        return decoder
+    available = _wuffs_module() is not None
+    if decoder == "wuffs" and not available:
+        raise ValueError(
+            "png decoder 'wuffs' needs the pywuffs package: pip install 'thermo-distill[fast-png]' (it builds from "
+            "source: a C++ compiler is needed), or use 'opencv'"
+        )
+    return "wuffs" if available else "opencv"
+
+
+_WUFFS: dict[str, Any] = {}  # "module": the pywuffs module or None, once looked up
+_WUFFS_DECODERS = threading.local()  # a decoder object is reused, one per thread and pixel format
+
+
+def _wuffs_module() -> Any:
+    if "module" not in _WUFFS:
+        try:
+            import pywuffs
+            import pywuffs.aux
+        except ImportError:
+            pywuffs = None
+        _WUFFS["module"] = pywuffs
+    return _WUFFS["module"]
+
+
+def _wuffs_decode(data: bytes, color_type: int) -> tuple[np.ndarray | None, str]:
+    """``(array, error)`` of a PNG by wuffs: RGB in B, G, R order (RGBA: alpha dropped, not composited), 16-bit
+    greyscale as native uint16. The PNG's CRC-32 and zlib Adler-32 checksums are verified (pywuffs turns them off
+    by default; libpng, OpenCV's decoder, checks them): a damaged file is an error, not wrong pixels."""
+    pywuffs = _wuffs_module()
+    cache = _WUFFS_DECODERS.__dict__.setdefault("decoders", {})
+    if color_type not in cache:
+        config = pywuffs.aux.ImageDecoderConfig()
+        config.enabled_decoders = [pywuffs.ImageDecoderType.PNG]
+        config.quirks = {pywuffs.ImageDecoderQuirks.IGNORE_CHECKSUM: 0}
+        formats = {0: "Y_16LE", 2: "BGR", 6: "BGRA_NONPREMUL"}  # swizzles only: no value is converted
+        config.pixel_format = getattr(pywuffs.PixelFormat, formats[color_type])
+        cache[color_type] = pywuffs.aux.ImageDecoder(config)
+    result = cache[color_type].decode(data)
+    if result.error_message:
+        return None, result.error_message
+    pixels = result.pixbuf
+    if color_type == 0:  # (H, W, 2) little-endian bytes
+        return pixels.view("<u2")[..., 0].astype(np.uint16, copy=False), ""
+    return (pixels[..., :3] if color_type == 6 else pixels), ""
+
+
+def _decode_png(
+    path: Path, kind: str, *, header_only: bool = False, decoder: str = "opencv"
+) -> tuple[np.ndarray | None, tuple[int, int]]:
+    """Check an MS^2 PNG's header and decode it (``decoder``: ``"wuffs"`` or ``"opencv"``, as resolved by
+    ``resolve_png_decoder``): ``(array, (H, W))``; RGB comes in B, G, R order.
 
     The file is read once (its header is checked from the same bytes that are decoded).
     """
@@ -302,15 +372,21 @@ def _decode_png(path: Path, kind: str, *, header_only: bool = False) -> tuple[np
         raise ValueError(f"MS^2 {kind} image {path} must be {description}, got a {found} PNG")
     if header_only:
         return None, (height, width)
-    try:
-        array = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-    except cv2.error as error:
-        raise ValueError(f"cannot read PNG {path}: {error}") from error
-    expected = (height, width, 3) if kind == "rgb" else (height, width)
-    if array is None or array.shape[:2] != expected[:2]:  # OpenCV returns None for truncated or corrupt data
-        raise ValueError(f"cannot read PNG {path}: OpenCV could not decode it (truncated or corrupt data)")
-    if kind == "rgb" and array.shape[2] == 4:  # RGBA: the alpha channel is dropped
-        array = array[..., :3]
+    if decoder == "wuffs":
+        array, error = _wuffs_decode(data, color_type)
+        if array is None:
+            raise ValueError(f"cannot read PNG {path}: wuffs could not decode it ({error})")
+    else:
+        try:
+            array = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        except cv2.error as error:
+            raise ValueError(f"cannot read PNG {path}: {error}") from error
+        if array is None:  # OpenCV returns None for truncated or corrupt data
+            raise ValueError(f"cannot read PNG {path}: OpenCV could not decode it (truncated or corrupt data)")
+        if kind == "rgb" and array.shape[2] == 4:  # RGBA: the alpha channel is dropped
+            array = array[..., :3]
+    if array.shape[:2] != (height, width):
+        raise ValueError(f"cannot read PNG {path}: decoded {array.shape[:2]}, its header says {(height, width)}")
     return array, (height, width)
 
 
@@ -319,13 +395,14 @@ def read_png_size(path: str | os.PathLike[str], kind: str) -> tuple[int, int]:
     return _decode_png(Path(path), kind, header_only=True)[1]
 
 
-def read_png(path: str | os.PathLike[str], kind: str) -> np.ndarray:
+def read_png(path: str | os.PathLike[str], kind: str, *, decoder: str = "auto") -> np.ndarray:
     """Read an MS^2 PNG and check its bit depth.
 
     Args:
         path: the PNG file.
         kind: ``"thermal"`` (16-bit greyscale, raw counts), ``"depth"`` (16-bit greyscale, metres * 256) or
             ``"rgb"`` (8-bit RGB; an alpha channel is dropped).
+        decoder: ``"auto"``, ``"wuffs"`` or ``"opencv"`` (``resolve_png_decoder``); the same array with either.
 
     Returns:
         ``(H, W)`` uint16 for thermal and depth, ``(H, W, 3)`` uint8 for RGB (in R, G, B order).
@@ -335,7 +412,7 @@ def read_png(path: str | os.PathLike[str], kind: str) -> np.ndarray:
         ValueError: the file is not a readable PNG or has another bit depth or colour type; the message names the
             path, what was expected and what was found.
     """
-    array, _ = _decode_png(Path(path), kind)
+    array, _ = _decode_png(Path(path), kind, decoder=resolve_png_decoder(decoder))
     if kind == "rgb":
         return np.ascontiguousarray(array[..., ::-1])
     return array
@@ -523,6 +600,8 @@ class MS2Dataset(Dataset):
         preprocess: ``"worker"`` (the items below) or ``"device"``: the items hold the resampled raw images
             (``thermal`` ``(1, H, W)`` float32 counts after the photometric augmentation, ``rgb`` ``(3, H, W)``
             uint8, no ``confidence``) and ``preprocess_batch`` finishes a batch on the training device.
+        png_decoder: ``"auto"`` (wuffs when ``pywuffs`` is installed, else OpenCV), ``"wuffs"`` or ``"opencv"``
+            (``resolve_png_decoder``); the items are the same bit for bit with either, wuffs is faster.
 
     Item (a dict; ``H, W = img_size``):
         - ``thermal``: ``(3, H, W)`` float32, MSCRF-normalized left thermal (the 3 channels are a stride-0 view of
@@ -581,6 +660,7 @@ class MS2Dataset(Dataset):
         max_thermal: float = THERMAL_MAX,
         seed: int | None = None,
         preprocess: str = "worker",
+        png_decoder: str = "auto",
     ) -> None:
         self.root = Path(root)
         self.split = canonical_split(split)
@@ -604,6 +684,7 @@ class MS2Dataset(Dataset):
         if preprocess not in PREPROCESS_CHOICES:
             raise ValueError(f"preprocess must be one of {PREPROCESS_CHOICES}, got {preprocess!r}")
         self.preprocess = preprocess
+        self.png_decoder = resolve_png_decoder(png_decoder)  # resolved here: the workers use the same one
         self._epoch = torch.zeros((), dtype=torch.int64).share_memory_()
 
         self.sequences = read_split_file(split_file_path(self.root, self.split))
@@ -726,7 +807,7 @@ class MS2Dataset(Dataset):
         return item
 
     def _load(self, path: Path, kind: str, size: tuple[int, int], seq: str) -> np.ndarray:
-        array, found = _decode_png(path, kind)
+        array, found = _decode_png(path, kind, decoder=self.png_decoder)
         if found != size:
             modality = "RGB" if kind == "rgb" else "thermal and depth"
             raise ValueError(

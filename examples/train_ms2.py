@@ -1797,7 +1797,8 @@ def _train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None
         + (f"teacher {args.teacher_backbone}, layers {list(hs.layers)} -> {list(hs.teacher_layers)}, " if hs else "")
         + f"{h}x{w}, {len(train_set)} train / {len(val_set)} val images, {steps_per_epoch} steps x {args.epochs} "
         f"epochs, batch {args.batch_size} x {rt.world} process(es), {rt.device}, {args.workers} loader worker(s) a "
-        f"process (preprocessing on the {'device' if args.preprocess == 'device' else 'workers'}); output {output_dir}"
+        f"process (preprocessing on the {'device' if args.preprocess == 'device' else 'workers'}, PNGs decoded by "
+        f"{train_set.png_decoder if isinstance(train_set, MS2Dataset) else 'the dataset'}); output {output_dir}"
     )
     logger = Logger(output_dir, rt, append=ckpt is not None, resume_step=step if ckpt is not None else None)
 
