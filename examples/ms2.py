@@ -109,6 +109,8 @@ CONTRAST_RANGE = (0.5, 1.5)
 PREPROCESS_CHOICES = ("worker", "device")
 PNG_DECODERS = ("auto", "wuffs", "opencv")  # see resolve_png_decoder
 _LUMA = (0.2126, 0.7152, 0.0722)  # Eq. 8's weights of R, G, B
+_LUMA_OF_NORMALIZED = np.array([w * s for w, s in zip(_LUMA, IMAGENET_STD, strict=True)], dtype=np.float32)
+_LUMA_OF_MEAN = sum(w * m for w, m in zip(_LUMA, IMAGENET_MEAN, strict=True))
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_COLOR_TYPES = {0: "greyscale", 2: "RGB", 3: "palette", 4: "greyscale+alpha", 6: "RGBA"}
@@ -844,15 +846,15 @@ class MS2Dataset(Dataset):
         if device:
             return {key: torch.from_numpy(np.ascontiguousarray(chw[::-1]))}
         out = np.empty((3, *self.img_size), dtype=np.float32)
-        luminance = np.zeros(self.img_size, dtype=np.float32)
-        for channel in range(3):  # (v / 255 - mean) / std as one multiply-add, and Eq. 8's luminance on the way
-            plane = out[channel]
-            np.multiply(chw[2 - channel], np.float32(1.0 / 255.0), out=plane, dtype=np.float32)
-            luminance += plane * np.float32(_LUMA[channel])
-            plane *= np.float32(1.0 / IMAGENET_STD[channel])
-            plane -= np.float32(IMAGENET_MEAN[channel] / IMAGENET_STD[channel])
+        for channel in range(3):  # (v / 255 - mean) / std: one pass from uint8 (src * a + src * 0 + b)
+            src, a = chw[2 - channel], 1.0 / (255.0 * IMAGENET_STD[channel])
+            b = -IMAGENET_MEAN[channel] / IMAGENET_STD[channel]
+            cv2.addWeighted(src, a, src, 0.0, b, dst=out[channel], dtype=cv2.CV_32F)
+        # Eq. 8's luminance of v / 255 from the normalized planes: sum_c w_c (std_c * out_c + mean_c), one pass.
+        luminance = _LUMA_OF_NORMALIZED @ out.reshape(3, -1)
         mean, std = cv2.meanStdDev(luminance)  # float64 sums; the population std, as luminance_confidence
-        confidence = (float(mean[0, 0]) + float(std[0, 0]) / 0.5) / 2  # Eq. 11, contrast_norm="max"
+        mean = float(mean[0, 0]) + _LUMA_OF_MEAN
+        confidence = (mean + float(std[0, 0]) / 0.5) / 2  # Eq. 11, contrast_norm="max"
         suffix = key.removeprefix("rgb")
         return {key: torch.from_numpy(out), "confidence" + suffix: torch.tensor(confidence, dtype=torch.float32)}
 
@@ -945,8 +947,13 @@ def _order_statistics(flat: np.ndarray, ranks: Sequence[int], bins: int = 4096) 
         return [low] * len(ranks)
     index = flat - np.float32(low)
     index *= np.float32((bins - 1) / (high - low))
-    index = index.astype(np.int32)  # truncation of values >= 0: floor, monotone in the value
-    cumulative = np.cumsum(np.bincount(index, minlength=bins))
+    if flat.size < 2**24 and bins <= 2**16:  # OpenCV's histogram counts in float32: exact below 2**24
+        index = index.astype(np.uint16)  # truncation of values >= 0: floor, monotone in the value
+        counts = cv2.calcHist([index.reshape(1, -1)], [0], None, [bins], [0, bins]).reshape(-1).astype(np.int64)
+    else:
+        index = index.astype(np.intp)
+        counts = np.bincount(index, minlength=bins)
+    cumulative = np.cumsum(counts)
     members: dict[int, np.ndarray] = {}
     values = []
     for rank in ranks:

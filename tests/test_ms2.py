@@ -791,7 +791,8 @@ def test_set_epoch_reaches_persistent_workers(tmp_path: Path) -> None:
         np.r_[np.random.default_rng(3).uniform(0, 1, 2000), [1e9]],  # one outlier: everything in bin 0
     ],
 )
-def test_histogram_select_equals_the_sorted_order(values: np.ndarray) -> None:
+@pytest.mark.parametrize("bins", [4096, 2**16 + 1])  # OpenCV's histogram of uint16 indices; np.bincount above
+def test_histogram_select_equals_the_sorted_order(values: np.ndarray, bins: int) -> None:
     flat = values.astype(np.float32)
     ranks = sorted({0, flat.size // 3, flat.size - 1, min(1, flat.size - 1)})
-    assert ms2._order_statistics(flat, ranks) == [float(np.sort(flat)[r]) for r in ranks]
+    assert ms2._order_statistics(flat, ranks, bins=bins) == [float(np.sort(flat)[r]) for r in ranks]
