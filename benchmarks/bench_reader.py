@@ -137,7 +137,8 @@ def decode_only(dataset: MS2Dataset, index: int, decoder: str) -> None:
         if decoder == "wuffs":
             array, error = ms2._wuffs_decode(data, data[25])  # the IHDR colour type
         else:
-            array = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+            flags = cv2.IMREAD_COLOR_RGB if data[25] in (2, 6) else cv2.IMREAD_UNCHANGED  # as the reader decodes
+            array = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
         if array is None:
             raise RuntimeError(f"cannot decode {path}")
 

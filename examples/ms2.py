@@ -109,7 +109,7 @@ CONTRAST_RANGE = (0.5, 1.5)
 PREPROCESS_CHOICES = ("worker", "device")
 PNG_DECODERS = ("auto", "wuffs", "opencv")  # see resolve_png_decoder
 _LUMA = (0.2126, 0.7152, 0.0722)  # Eq. 8's weights of R, G, B
-_LUMA_OF_NORMALIZED = np.array([w * s for w, s in zip(_LUMA, IMAGENET_STD, strict=True)], dtype=np.float32)
+_LUMA_OF_NORMALIZED = tuple(w * s for w, s in zip(_LUMA, IMAGENET_STD, strict=True))
 _LUMA_OF_MEAN = sum(w * m for w, m in zip(_LUMA, IMAGENET_MEAN, strict=True))
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -329,16 +329,17 @@ def _wuffs_module() -> Any:
 
 
 def _wuffs_decode(data: bytes, color_type: int) -> tuple[np.ndarray | None, str]:
-    """``(array, error)`` of a PNG by wuffs: RGB in B, G, R order (RGBA: alpha dropped, not composited), 16-bit
-    greyscale as native uint16. The PNG's CRC-32 and zlib Adler-32 checksums are verified (pywuffs turns them off
-    by default; libpng, OpenCV's decoder, checks them): a damaged file is an error, not wrong pixels."""
+    """``(array, error)`` of a PNG by wuffs: an RGB or RGBA file as ``(H, W, 4)`` R, G, B, A (A = 255 for RGB: wuffs
+    writes four channels faster than three, and so does the antialiased resize that follows), 16-bit greyscale as
+    native uint16. The PNG's CRC-32 and zlib Adler-32 checksums are verified (pywuffs turns them off by default;
+    libpng, OpenCV's decoder, checks them): a damaged file is an error, not wrong pixels."""
     pywuffs = _wuffs_module()
     cache = _WUFFS_DECODERS.__dict__.setdefault("decoders", {})
     if color_type not in cache:
         config = pywuffs.aux.ImageDecoderConfig()
         config.enabled_decoders = [pywuffs.ImageDecoderType.PNG]
         config.quirks = {pywuffs.ImageDecoderQuirks.IGNORE_CHECKSUM: 0}
-        formats = {0: "Y_16LE", 2: "BGR", 6: "BGRA_NONPREMUL"}  # swizzles only: no value is converted
+        formats = {0: "Y_16LE", 2: "RGBA_NONPREMUL", 6: "RGBA_NONPREMUL"}  # no value is converted or blended
         config.pixel_format = getattr(pywuffs.PixelFormat, formats[color_type])
         cache[color_type] = pywuffs.aux.ImageDecoder(config)
     result = cache[color_type].decode(data)
@@ -347,14 +348,15 @@ def _wuffs_decode(data: bytes, color_type: int) -> tuple[np.ndarray | None, str]
     pixels = result.pixbuf
     if color_type == 0:  # (H, W, 2) little-endian bytes
         return pixels.view("<u2")[..., 0].astype(np.uint16, copy=False), ""
-    return (pixels[..., :3] if color_type == 6 else pixels), ""
+    return pixels, ""
 
 
 def _decode_png(
     path: Path, kind: str, *, header_only: bool = False, decoder: str = "opencv"
 ) -> tuple[np.ndarray | None, tuple[int, int]]:
     """Check an MS^2 PNG's header and decode it (``decoder``: ``"wuffs"`` or ``"opencv"``, as resolved by
-    ``resolve_png_decoder``): ``(array, (H, W))``; RGB comes in B, G, R order.
+    ``resolve_png_decoder``): ``(array, (H, W))``; RGB as ``(H, W, 3)`` or ``(H, W, 4)`` (wuffs: a fourth channel,
+    alpha or 255, to be ignored), in R, G, B order.
 
     The file is read once (its header is checked from the same bytes that are decoded).
     """
@@ -380,13 +382,12 @@ def _decode_png(
             raise ValueError(f"cannot read PNG {path}: wuffs could not decode it ({error})")
     else:
         try:
-            array = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+            flags = cv2.IMREAD_COLOR_RGB if kind == "rgb" else cv2.IMREAD_UNCHANGED  # RGB: alpha dropped by libpng
+            array = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
         except cv2.error as error:
             raise ValueError(f"cannot read PNG {path}: {error}") from error
         if array is None:  # OpenCV returns None for truncated or corrupt data
             raise ValueError(f"cannot read PNG {path}: OpenCV could not decode it (truncated or corrupt data)")
-        if kind == "rgb" and array.shape[2] == 4:  # RGBA: the alpha channel is dropped
-            array = array[..., :3]
     if array.shape[:2] != (height, width):
         raise ValueError(f"cannot read PNG {path}: decoded {array.shape[:2]}, its header says {(height, width)}")
     return array, (height, width)
@@ -416,7 +417,7 @@ def read_png(path: str | os.PathLike[str], kind: str, *, decoder: str = "auto") 
     """
     array, _ = _decode_png(Path(path), kind, decoder=resolve_png_decoder(decoder))
     if kind == "rgb":
-        return np.ascontiguousarray(array[..., ::-1])
+        return np.ascontiguousarray(array[..., :3])
     return array
 
 
@@ -795,8 +796,8 @@ class MS2Dataset(Dataset):
                 item[key] = self._thermal(raw, draw, device)
         for key in ("rgb", "rgb_right"):
             if key in paths:
-                bgr = self._load(paths[key], "rgb", sizes["rgb"], seq)
-                item.update(self._rgb(bgr, draw, key, device))
+                rgb = self._load(paths[key], "rgb", sizes["rgb"], seq)
+                item.update(self._rgb(rgb, draw, key, device))
         depth = self._load(paths["depth"], "depth", sizes["thermal"], seq)
         metres = np.multiply(_nearest(depth, draw, self.img_size), np.float32(1.0 / DEPTH_SCALE), dtype=np.float32)
         item["depth"] = torch.from_numpy(metres)[None]  # / 256 is exact in float32: a power of two
@@ -822,36 +823,41 @@ class MS2Dataset(Dataset):
     def _thermal(self, raw: np.ndarray, draw: _Draw, device: bool) -> Tensor:
         if not (device or self.augment):  # evaluation: the one function that predict.py also calls
             return preprocess_thermal(raw, self.img_size)
-        # Shift by the (integer) minimum before float32: exact, and it keeps the float32 resolution of the counts
-        # (the percentile min-max that follows is shift invariant; the augmentation's clip is shifted with it).
-        offset = 0.0 if device else float(raw.min())
-        x = raw.astype(np.float32)
-        if offset:
-            x -= np.float32(offset)
-        mean = float(x.mean(dtype=np.float64)) if self.augment else 0.0
+        # Shift by the integer minimum first (exact, in uint16), which keeps the float32 resolution of the counts (the
+        # percentile min-max that follows is shift invariant; the augmentation's clip is shifted with it).
+        offset = 0 if device else int(cv2.minMaxLoc(raw)[0])
+        counts = raw - np.uint16(offset) if offset else raw
+        if self.augment:
+            # adjust_thermal, (x - mean) * contrast + mean + brightness, as one pass from the integer counts before
+            # the resize (an affine map commutes with the bilinear resize); its clip to the sensor range after it.
+            mean = cv2.mean(counts)[0]  # float64
+            bias = mean * (1.0 - draw.contrast) + draw.brightness
+            x = cv2.addWeighted(counts, draw.contrast, counts, 0.0, bias, dtype=cv2.CV_32F)
+        else:
+            x = counts.astype(np.float32)
         x = _crop(_resize_linear(x, draw.grid), draw, self.img_size)
-        if self.augment:  # adjust_thermal: (x - mean) * contrast + mean + brightness, clipped to the sensor range
-            x = x * np.float32(draw.contrast)
-            x += np.float32(mean * (1.0 - draw.contrast) + draw.brightness)
-            np.clip(x, -offset, self.max_thermal - offset, out=x)
+        x = np.clip(x, -offset, self.max_thermal - offset) if self.augment else np.ascontiguousarray(x)
         if device:
-            return torch.from_numpy(np.ascontiguousarray(x))[None]
+            return torch.from_numpy(x)[None]
         return torch.from_numpy(_normalize_thermal_np(x))[None].expand(3, -1, -1)
 
-    def _rgb(self, bgr: np.ndarray, draw: _Draw, key: str, device: bool) -> dict[str, Tensor]:
-        image = torch.from_numpy(bgr).permute(2, 0, 1)[None]  # a channels-last view: torch's fast uint8 path
-        if tuple(image.shape[-2:]) != draw.grid:
+    def _rgb(self, rgb: np.ndarray, draw: _Draw, key: str, device: bool) -> dict[str, Tensor]:
+        image = torch.from_numpy(rgb).permute(2, 0, 1)[None]  # a channels-last view: torch's fast uint8 path
+        if tuple(image.shape[-2:]) != draw.grid:  # 3 or 4 channels (the 4th, if any, is dropped below)
             image = F.interpolate(image, size=draw.grid, mode="bilinear", align_corners=False, antialias=True)
-        chw = _crop(image[0].numpy(), draw, self.img_size)  # (3, H, W) in OpenCV's B, G, R order (a view)
-        if device:
-            return {key: torch.from_numpy(np.ascontiguousarray(chw[::-1]))}
+        chw = _crop(image[0, :3].numpy(), draw, self.img_size)  # (3, H, W) R, G, B (a view)
+        if device:  # the crop as a view (the batch collation copies it); a flipped one has negative strides
+            return {key: torch.from_numpy(np.ascontiguousarray(chw) if draw.flip else chw)}
         out = np.empty((3, *self.img_size), dtype=np.float32)
         for channel in range(3):  # (v / 255 - mean) / std: one pass from uint8 (src * a + src * 0 + b)
-            src, a = chw[2 - channel], 1.0 / (255.0 * IMAGENET_STD[channel])
+            src, a = chw[channel], 1.0 / (255.0 * IMAGENET_STD[channel])
             b = -IMAGENET_MEAN[channel] / IMAGENET_STD[channel]
             cv2.addWeighted(src, a, src, 0.0, b, dst=out[channel], dtype=cv2.CV_32F)
-        # Eq. 8's luminance of v / 255 from the normalized planes: sum_c w_c (std_c * out_c + mean_c), one pass.
-        luminance = _LUMA_OF_NORMALIZED @ out.reshape(3, -1)
+        # Eq. 8's luminance of v / 255 from the normalized planes: sum_c w_c (std_c * out_c + mean_c). Two OpenCV
+        # passes, not a matrix product: numpy's BLAS would start threads that spin in every loader worker.
+        w = _LUMA_OF_NORMALIZED
+        luminance = cv2.addWeighted(out[0], w[0], out[1], w[1], 0.0)
+        cv2.scaleAdd(out[2], w[2], luminance, dst=luminance)
         mean, std = cv2.meanStdDev(luminance)  # float64 sums; the population std, as luminance_confidence
         mean = float(mean[0, 0]) + _LUMA_OF_MEAN
         confidence = (mean + float(std[0, 0]) / 0.5) / 2  # Eq. 11, contrast_norm="max"

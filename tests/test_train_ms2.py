@@ -26,6 +26,7 @@ import torch.multiprocessing as mp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples"))
 
+import ms2  # noqa: E402
 import train_ms2  # noqa: E402
 from mscrf import MSCRF, MSCRFConfig, MSCRFStereo, build_mscrf  # noqa: E402
 
@@ -382,8 +383,10 @@ def test_preprocess_device_with_a_worker_gives_the_same_run(mono_run: dict, tmp_
     with pytest.MonkeyPatch.context() as mp_:
         mp_.setattr(train_ms2, "SYNTHETIC_FRAMES", TINY_FRAMES)
         stdout = run(["--synthetic", *argv])
-    assert "1 loader worker(s) a process (preprocessing on the device)" in stdout
-    assert "0 loader worker(s) a process (preprocessing on the workers)" in mono_run["stdout"]
+    decoder = ms2.resolve_png_decoder()  # the start line names the PNG decoder in use
+    assert f"1 loader worker(s) a process (preprocessing on the device, PNGs decoded by {decoder})" in stdout
+    worker_side = f"0 loader worker(s) a process (preprocessing on the workers, PNGs decoded by {decoder})"
+    assert worker_side in mono_run["stdout"]
     expected = json.loads((mono_run["out"] / "metrics.json").read_text())
     got = json.loads((tmp_path / "device" / "metrics.json").read_text())
     for split in expected:
