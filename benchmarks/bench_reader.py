@@ -264,36 +264,45 @@ def main(argv: list[str] | None = None) -> int:
     print("median CPU ms per item (one worker process on one core); ratios are medians of per-item ratios:")
     print(
         "| case | decoder | reference | reader | worker (--preprocess device) | decode | reader / decode "
-        "| worker / decode | reference / reader | reader items/s | workers for 100 / 300 items/s |"
+        "| worker / decode | reader / OpenCV decode | worker / OpenCV decode | reference / reader | reader items/s "
+        "| workers for 100 / 300 items/s |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    goals: dict[str, dict[str, bool]] = {decoder: {} for decoder in decoders}
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    # Goals per decoder, against two floors: the decoder's own (its decode-only time) and OpenCV's decode-only time
+    # (the floor the issue's "3.9x today" was measured against).
+    goals = {(decoder, floor): {} for decoder in decoders for floor in ("own", "opencv")}
     for name, decoder, medians, times in rows:
-        reader, worker, decode = (f"{kind} {decoder}" for kind in ("reader", "worker", "decode"))
-        ratios = {
-            "floor": _ratio(times, reader, decode),
-            "device": _ratio(times, worker, decode),
-            "speedup": _ratio(times, "reference", reader),
-        }
-        met = goals[decoder]
-        if "no RGB" not in name:  # the issue's floor goal: train/eval x mono/stereo with RGB
-            met["floor"] = met.get("floor", True) and ratios["floor"] <= FLOOR_GOAL
-        met["device"] = met.get("device", True) and ratios["device"] <= DEVICE_GOAL
-        met["speedup"] = met.get("speedup", True) and ratios["speedup"] >= SPEEDUP_GOAL
+        reader, worker = f"reader {decoder}", f"worker {decoder}"
+        ratios = {"speedup": _ratio(times, "reference", reader)}
+        for floor, decode in (("own", f"decode {decoder}"), ("opencv", "decode opencv")):
+            ratios["floor", floor] = _ratio(times, reader, decode)
+            ratios["device", floor] = _ratio(times, worker, decode)
+            met = goals[decoder, floor]
+            if "no RGB" not in name:  # the issue's floor goal: train/eval x mono/stereo with RGB
+                met["floor"] = met.get("floor", True) and ratios["floor", floor] <= FLOOR_GOAL
+            met["device"] = met.get("device", True) and ratios["device", floor] <= DEVICE_GOAL
+            met["speedup"] = met.get("speedup", True) and ratios["speedup"] >= SPEEDUP_GOAL
         rate = 1.0 / medians[reader]
         print(
             f"| {name} | {decoder} | {medians['reference'] * 1e3:.1f} | {medians[reader] * 1e3:.1f} | "
-            f"{medians[worker] * 1e3:.1f} | {medians[decode] * 1e3:.1f} | {ratios['floor']:.2f} | "
-            f"{ratios['device']:.2f} | {ratios['speedup']:.2f}x | {rate:.0f} | "
+            f"{medians[worker] * 1e3:.1f} | {medians[f'decode {decoder}'] * 1e3:.1f} | "
+            f"{ratios['floor', 'own']:.2f} | {ratios['device', 'own']:.2f} | {ratios['floor', 'opencv']:.2f} | "
+            f"{ratios['device', 'opencv']:.2f} | {ratios['speedup']:.2f}x | {rate:.0f} | "
             f"{math.ceil(100 / rate)} / {math.ceil(300 / rate)} |"
         )
     print()
-    for decoder in decoders:
-        met = goals[decoder]
+
+    def verdict(ok: bool) -> str:
+        return "met" if ok else "NOT met"
+
+    for (decoder, floor), met in goals.items():
+        if decoder == "opencv" and floor == "opencv":
+            continue  # the same as its own floor
+        against = "its own decode" if floor == "own" else "OpenCV's decode"
         print(
-            f"{decoder}: reader / decode <= {FLOOR_GOAL} (with RGB) {'met' if met['floor'] else 'NOT met'}; "
-            f"worker / decode <= {DEVICE_GOAL} {'met' if met['device'] else 'NOT met'}; "
-            f"reference / reader >= {SPEEDUP_GOAL} {'met' if met['speedup'] else 'NOT met'}"
+            f"{decoder} reader, against {against}: reader / decode <= {FLOOR_GOAL} (with RGB) "
+            f"{verdict(met['floor'])}; worker / decode <= {DEVICE_GOAL} {verdict(met['device'])}; "
+            f"reference / reader >= {SPEEDUP_GOAL} {verdict(met['speedup'])}"
         )
     print(f"differences below: the reader with {decoders[-1]} (the arrays decoded are the same with either)")
     print()

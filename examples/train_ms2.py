@@ -40,7 +40,6 @@ import os
 import random
 import shutil
 import sys
-import tempfile
 import time
 import warnings
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -149,6 +148,8 @@ SYNTHETIC_FRAMES = {"train": 40, "val": 12, "test_day": 40, "test_night": 40, "t
 SYNTHETIC_MARKER = "synthetic_ms2.json"
 # Where --synthetic caches its pretrained RGB teacher (examples/pretrain_teacher.py), one folder per configuration.
 SYNTHETIC_TEACHER_CACHE = Path("runs") / "synthetic_teacher"
+# Where --synthetic keeps its tree when no --data-root is given, one folder per tree (spec and writer's source).
+SYNTHETIC_DATA_CACHE = Path("runs") / "synthetic_ms2"
 
 # Flags a resumed run or an evaluated checkpoint restores when they are not given again.
 _RESTORED = (
@@ -219,8 +220,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--synthetic",
         action="store_true",
         default=None,
-        help="write a synthetic MS^2 tree (under --data-root, else a temporary folder) and pick a CPU-sized "
+        help="write a synthetic MS^2 tree (under --data-root, else once into --data-cache) and pick a CPU-sized "
         "configuration that explicit flags override",
+    )
+    g.add_argument(
+        "--data-cache",
+        type=Path,
+        default=None,
+        help="--synthetic without --data-root: folder of the synthetic trees, one subfolder per tree (its seed, "
+        "sizes, frames and the writer's source), written on first use and reused [runs/synthetic_ms2]",
     )
     g.add_argument(
         "--teacher-cache",
@@ -658,22 +666,19 @@ def _to_tuple(value: Any) -> Any:
 # ======================================================================================================================
 # data
 # ======================================================================================================================
-def prepare_synthetic(
-    args: argparse.Namespace, rt: Runtime, frames: Mapping[str, int] | None = None
-) -> tuple[Path, tempfile.TemporaryDirectory | None]:
-    """Write the synthetic tree (rank 0) under --data-root or a temporary folder, or reuse an identical one.
+def prepare_synthetic(args: argparse.Namespace, rt: Runtime, frames: Mapping[str, int] | None = None) -> Path:
+    """Write the synthetic tree (rank 0) under --data-root, or reuse an identical one there; without --data-root, the
+    tree lives in ``--data-cache/<key>`` (key: a hash of the tree's spec and of the writer's source, so a changed
+    writer gives a new tree), written once (into a partial folder renamed into place when complete, so a killed run
+    leaves no half tree to reuse) and reused by later runs.
 
-    ``frames``: frames per sequence by split (default ``SYNTHETIC_FRAMES``).
+    ``frames``: frames per sequence by split (default ``SYNTHETIC_FRAMES``). Returns the tree's root.
     """
+    import hashlib
+
+    import synthetic_ms2
     from synthetic_ms2 import write_synthetic_ms2
 
-    temp: tempfile.TemporaryDirectory | None = None
-    if args.data_root is not None:
-        root = Path(args.data_root)
-    else:
-        if rt.main:
-            temp = tempfile.TemporaryDirectory(prefix="synthetic_ms2_")
-        root = Path(rt.broadcast(temp.name if temp is not None else None))
     h, w = args.img_size
     spec = {
         "seed": int(args.seed),
@@ -681,6 +686,33 @@ def prepare_synthetic(
         "rgb_size": [h, int(round(w * 1.2))],  # RGB is resized to the thermal size by the reader anyway
         "frames_per_seq": dict(SYNTHETIC_FRAMES if frames is None else frames),
     }
+    if args.data_root is None:
+        source = Path(synthetic_ms2.__file__).read_bytes()
+        key = hashlib.sha256(json.dumps(spec, sort_keys=True).encode() + source).hexdigest()[:12]
+        cache = Path(getattr(args, "data_cache", None) or SYNTHETIC_DATA_CACHE)
+        root = cache / key
+        if rt.main and not (root / SYNTHETIC_MARKER).is_file():
+            partial = cache / f".{key}.partial-{os.getpid()}"
+            shutil.rmtree(partial, ignore_errors=True)
+            shutil.rmtree(root, ignore_errors=True)  # a folder without the marker: not a finished tree of ours
+            start = time.perf_counter()
+            write_synthetic_ms2(partial, seed=spec["seed"], thermal_size=tuple(spec["thermal_size"]),
+                                rgb_size=tuple(spec["rgb_size"]), frames_per_seq=spec["frames_per_seq"])  # fmt: skip
+            (partial / SYNTHETIC_MARKER).write_text(json.dumps(spec, indent=1))
+            try:
+                os.replace(partial, root)
+            except OSError:  # another run finished the same tree first: use that one
+                if not (root / SYNTHETIC_MARKER).is_file():
+                    raise
+                shutil.rmtree(partial, ignore_errors=True)
+            written = sum(n * (8 if s == "train" else 3) for s, n in spec["frames_per_seq"].items())
+            print(f"synthetic MS^2 tree: wrote {written} frames to {root} in {time.perf_counter() - start:.1f} s "
+                  "(kept for later runs)", flush=True)  # fmt: skip
+        elif rt.main:
+            print(f"synthetic MS^2 tree: reusing {root}", flush=True)
+        rt.barrier()
+        return root
+    root = Path(args.data_root)
     if rt.main:
         marker = root / SYNTHETIC_MARKER
         existing = json.loads(marker.read_text()) if marker.is_file() else None
@@ -704,7 +736,7 @@ def prepare_synthetic(
             written = sum(n * (8 if s == "train" else 3) for s, n in spec["frames_per_seq"].items())
             print(f"synthetic MS^2 tree: wrote {written} frames to {root} in {time.perf_counter() - start:.1f} s")
     rt.barrier()
-    return root, temp
+    return root
 
 
 def synthetic_teacher(args: argparse.Namespace, rt: Runtime) -> Path | None:
@@ -1450,11 +1482,11 @@ def _main(parsed: argparse.Namespace, rt: Runtime) -> int:
                 f"--synthetic: a CPU-sized configuration (explicit flags override it): {chosen}; encoder "
                 f"{config.encoder} {config.encoder_kwargs}, decoder dims {list(config.crf_dims)}"
             )
-        root, temp = prepare_synthetic(args, rt)
+        root = prepare_synthetic(args, rt)
         if not args.eval_only and ckpt is None:
             synthetic_teacher(args, rt)
     else:
-        root, temp = Path(args.data_root), None
+        root = Path(args.data_root)
     try:
         if args.eval_only:
             return _eval_only(args, rt, ckpt, root)
@@ -1464,8 +1496,6 @@ def _main(parsed: argparse.Namespace, rt: Runtime) -> int:
         return code
     finally:
         rt.barrier()
-        if temp is not None:
-            temp.cleanup()
 
 
 def _check_backbones(args: argparse.Namespace) -> None:

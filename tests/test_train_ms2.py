@@ -7,6 +7,7 @@ Every run is ``train_ms2.main(argv)`` in this process (DDP: two spawned processe
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import io
 import json
@@ -28,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples"))
 
 import ms2  # noqa: E402
 import train_ms2  # noqa: E402
+from ms2 import MS2Dataset  # noqa: E402
 from mscrf import MSCRF, MSCRFConfig, MSCRFStereo, build_mscrf  # noqa: E402
 
 from thermo_distill.metrics import DEPTH_METRIC_KEYS, DISPARITY_METRIC_KEYS  # noqa: E402
@@ -595,3 +597,29 @@ def test_more_clear_errors(mono_run: dict, tmp_path: Path) -> None:
             cv2.imwrite(str(png), np.zeros(cv2.imread(str(png), cv2.IMREAD_UNCHANGED).shape, np.uint16))
     with pytest.raises(ValueError, match="the val split .* has no valid ground-truth pixel"):
         train_ms2.main(common(blank, tmp_path / "o2"))
+
+
+def test_synthetic_tree_is_cached_by_its_spec_and_writer(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """--synthetic without --data-root: the tree is written once into --data-cache/<key> and reused; a leftover
+    partial folder or a folder without the marker is not taken for a tree; another spec is another key."""
+    frames = {"train": 1, "val": 1, "test_day": 1, "test_night": 1, "test_rainy": 1}
+    args = argparse.Namespace(seed=0, img_size=(16, 40), data_root=None, data_cache=tmp_path / "cache")
+    rt = train_ms2.Runtime()
+    root = train_ms2.prepare_synthetic(args, rt, frames=frames)
+    assert root.parent == tmp_path / "cache" and (root / train_ms2.SYNTHETIC_MARKER).is_file()
+    assert "wrote" in capsys.readouterr().out
+    assert [p.name for p in (tmp_path / "cache").iterdir()] == [root.name]  # no partial folder left
+    first = {p: p.stat().st_mtime_ns for p in root.rglob("*.png")}
+    assert train_ms2.prepare_synthetic(args, rt, frames=frames) == root
+    assert "reusing" in capsys.readouterr().out
+    assert {p: p.stat().st_mtime_ns for p in root.rglob("*.png")} == first  # not rewritten
+    items = MS2Dataset(root, "train", img_size=(16, 40))
+    assert len(items) == 8 and items[0]["thermal"].shape == (3, 16, 40)
+
+    (root / train_ms2.SYNTHETIC_MARKER).unlink()  # as if a run died while writing it in place
+    assert train_ms2.prepare_synthetic(args, rt, frames=frames) == root
+    assert "wrote" in capsys.readouterr().out and (root / train_ms2.SYNTHETIC_MARKER).is_file()
+
+    args.seed = 1
+    other = train_ms2.prepare_synthetic(args, rt, frames=frames)
+    assert other != root and other.parent == root.parent
