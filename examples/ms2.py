@@ -376,18 +376,16 @@ def _decode_png(
         raise ValueError(f"MS^2 {kind} image {path} must be {description}, got a {found} PNG")
     if header_only:
         return None, (height, width)
-    if decoder == "wuffs":
-        array, error = _wuffs_decode(data, color_type)
-        if array is None:
-            raise ValueError(f"cannot read PNG {path}: wuffs could not decode it ({error})")
-    else:
+    array, wuffs_error = _wuffs_decode(data, color_type) if decoder == "wuffs" else (None, "")
+    if array is None:  # OpenCV, or after wuffs refused: it does not take every valid PNG (interlaced 16-bit grey)
         try:
             flags = cv2.IMREAD_COLOR_RGB if kind == "rgb" else cv2.IMREAD_UNCHANGED  # RGB: alpha dropped by libpng
             array = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
         except cv2.error as error:
             raise ValueError(f"cannot read PNG {path}: {error}") from error
         if array is None:  # OpenCV returns None for truncated or corrupt data
-            raise ValueError(f"cannot read PNG {path}: OpenCV could not decode it (truncated or corrupt data)")
+            also = f"; wuffs: {wuffs_error}" if wuffs_error else ""
+            raise ValueError(f"cannot read PNG {path}: OpenCV could not decode it (truncated or corrupt data{also})")
     if array.shape[:2] != (height, width):
         raise ValueError(f"cannot read PNG {path}: decoded {array.shape[:2]}, its header says {(height, width)}")
     return array, (height, width)

@@ -40,6 +40,27 @@ def _opencv_png(array: np.ndarray, level: int) -> bytes:
     return encoded.tobytes()
 
 
+def _interlaced_png(array: np.ndarray) -> bytes:
+    """An Adam7-interlaced PNG of a 16-bit greyscale or 8-bit RGB array, written by hand (filter 0 on every row):
+    neither Pillow nor OpenCV writes interlaced files."""
+    height, width = array.shape[:2]
+    bit_depth, colour = (16, 0) if array.dtype == np.uint16 else (8, 2)
+    passes = [(0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2)]
+    raw = bytearray()
+    for x0, y0, dx, dy in passes:
+        sub = array[y0::dy, x0::dx]
+        for row in sub if sub.shape[0] and sub.shape[1] else []:  # an empty pass has no rows at all
+            raw += b"\x00" + row.astype(">u2" if bit_depth == 16 else np.uint8).tobytes()
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return len(body).to_bytes(4, "big") + kind + body + zlib.crc32(kind + body).to_bytes(4, "big")
+
+    header = width.to_bytes(4, "big") + height.to_bytes(4, "big") + bytes([bit_depth, colour, 0, 0, 1])
+    return (
+        b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(bytes(raw))) + chunk(b"IEND", b"")
+    )
+
+
 def _chunks(data: bytes) -> list[tuple[bytes, int, int]]:
     """(type, start of the chunk's data, its length) of every chunk of a PNG."""
     found, position = [], 8
@@ -114,6 +135,23 @@ def test_wuffs_and_opencv_decode_the_same_array(tmp_path: Path, name: str, kind:
     if name.startswith("rgba"):  # the alpha channel is dropped, not composited over a background
         source = np.asarray(Image.open(io.BytesIO(data)))
         np.testing.assert_array_equal(wuffs, source[..., :3])
+
+
+@pytest.mark.parametrize("decoder", ["opencv", pytest.param("wuffs", marks=needs_wuffs)])
+@pytest.mark.parametrize("kind", ["thermal", "rgb"])
+def test_interlaced_pngs_are_read(tmp_path: Path, decoder: str, kind: str) -> None:
+    """wuffs refuses interlaced 16-bit greyscale ("unsupported pixel format"); the reader then decodes it with OpenCV
+    instead of failing on a valid file."""
+    rng = np.random.default_rng(2)
+    array = (
+        rng.integers(0, 2**16, (37, 53), dtype=np.uint16)
+        if kind == "thermal"
+        else rng.integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    )
+    path = tmp_path / "interlaced.png"
+    path.write_bytes(_interlaced_png(array))
+    assert path.read_bytes()[28] == 1  # the IHDR interlace method: Adam7
+    np.testing.assert_array_equal(ms2.read_png(path, kind, decoder=decoder), array)
 
 
 @needs_wuffs
