@@ -134,11 +134,7 @@ def decode_only(dataset: MS2Dataset, index: int, decoder: str) -> None:
     """Read and decode the item's PNGs, nothing else (no header check, no size check)."""
     for path in dataset.paths(index).values():
         data = path.read_bytes()
-        if decoder == "wuffs":
-            array, error = ms2._wuffs_decode(data, data[25])  # the IHDR colour type
-        else:
-            flags = cv2.IMREAD_COLOR_RGB if data[25] in (2, 6) else cv2.IMREAD_UNCHANGED  # as the reader decodes
-            array = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
+        array, _ = ms2._decode_bytes(data, data[25], decoder)  # data[25]: the IHDR colour type
         if array is None:
             raise RuntimeError(f"cannot decode {path}")
 

@@ -335,20 +335,41 @@ def _wuffs_decode(data: bytes, color_type: int) -> tuple[np.ndarray | None, str]
     libpng, OpenCV's decoder, checks them): a damaged file is an error, not wrong pixels."""
     pywuffs = _wuffs_module()
     cache = _WUFFS_DECODERS.__dict__.setdefault("decoders", {})
-    if color_type not in cache:
+    pixel_format = "Y_16LE" if color_type == 0 else "RGBA_NONPREMUL"  # no value is converted or blended
+    if pixel_format not in cache:
         config = pywuffs.aux.ImageDecoderConfig()
         config.enabled_decoders = [pywuffs.ImageDecoderType.PNG]
         config.quirks = {pywuffs.ImageDecoderQuirks.IGNORE_CHECKSUM: 0}
-        formats = {0: "Y_16LE", 2: "RGBA_NONPREMUL", 6: "RGBA_NONPREMUL"}  # no value is converted or blended
-        config.pixel_format = getattr(pywuffs.PixelFormat, formats[color_type])
-        cache[color_type] = pywuffs.aux.ImageDecoder(config)
-    result = cache[color_type].decode(data)
+        config.pixel_format = getattr(pywuffs.PixelFormat, pixel_format)
+        cache[pixel_format] = pywuffs.aux.ImageDecoder(config)
+    result = cache[pixel_format].decode(data)
     if result.error_message:
         return None, result.error_message
     pixels = result.pixbuf
     if color_type == 0:  # (H, W, 2) little-endian bytes
         return pixels.view("<u2")[..., 0].astype(np.uint16, copy=False), ""
     return pixels, ""
+
+
+def _decode_bytes(data: bytes, color_type: int, decoder: str) -> tuple[np.ndarray | None, str]:
+    """``(array, "")`` of a PNG's bytes whose header was checked, or ``(None, why)``: by wuffs, or by OpenCV for
+    ``decoder="opencv"`` and for a file wuffs refuses (it does not take every valid PNG: interlaced 16-bit grey).
+    RGB (colour types 2 and 6) in R, G, B order, ``(H, W, 3)`` from OpenCV (alpha dropped by libpng) or ``(H, W, 4)``
+    from wuffs (a fourth channel, alpha or 255, to be ignored)."""
+    wuffs_error = ""
+    if decoder == "wuffs":
+        array, wuffs_error = _wuffs_decode(data, color_type)
+        if array is not None:
+            return array, ""
+    also = f"; wuffs: {wuffs_error}" if wuffs_error else ""
+    flags = cv2.IMREAD_COLOR_RGB if color_type in (2, 6) else cv2.IMREAD_UNCHANGED
+    try:
+        array = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
+    except cv2.error as error:
+        return None, f"{error}{also}"
+    if array is None:  # OpenCV returns None for truncated or corrupt data
+        return None, f"OpenCV could not decode it (truncated or corrupt data{also})"
+    return array, ""
 
 
 def _decode_png(
@@ -376,16 +397,9 @@ def _decode_png(
         raise ValueError(f"MS^2 {kind} image {path} must be {description}, got a {found} PNG")
     if header_only:
         return None, (height, width)
-    array, wuffs_error = _wuffs_decode(data, color_type) if decoder == "wuffs" else (None, "")
-    if array is None:  # OpenCV, or after wuffs refused: it does not take every valid PNG (interlaced 16-bit grey)
-        try:
-            flags = cv2.IMREAD_COLOR_RGB if kind == "rgb" else cv2.IMREAD_UNCHANGED  # RGB: alpha dropped by libpng
-            array = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
-        except cv2.error as error:
-            raise ValueError(f"cannot read PNG {path}: {error}") from error
-        if array is None:  # OpenCV returns None for truncated or corrupt data
-            also = f"; wuffs: {wuffs_error}" if wuffs_error else ""
-            raise ValueError(f"cannot read PNG {path}: OpenCV could not decode it (truncated or corrupt data{also})")
+    array, why = _decode_bytes(data, color_type, decoder)
+    if array is None:
+        raise ValueError(f"cannot read PNG {path}: {why}")
     if array.shape[:2] != (height, width):
         raise ValueError(f"cannot read PNG {path}: decoded {array.shape[:2]}, its header says {(height, width)}")
     return array, (height, width)
