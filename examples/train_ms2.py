@@ -151,8 +151,10 @@ SYNTHETIC_TEACHER_CACHE = Path("runs") / "synthetic_teacher"
 # Where --synthetic keeps its tree when no --data-root is given, one folder per tree (spec and writer's source).
 SYNTHETIC_DATA_CACHE = Path("runs") / "synthetic_ms2"
 
-# Flags a resumed run or an evaluated checkpoint restores when they are not given again.
-_RESTORED = (
+# What a resumed run cannot change: the architecture (the checkpoint's weights, wrapper and optimizer state are
+# of that network). Flags that are applied on resume: lr, weight decay, epochs (said in the log), and the loss
+# weights, batch size, steps, data options, which are read from args as in a fresh run.
+_ARCHITECTURE = (
     "mode",
     "backbone",
     "teacher_backbone",
@@ -160,6 +162,15 @@ _RESTORED = (
     "encoder_kwargs",
     "teacher_kwargs",
     "img_size",
+    "max_disp",
+    "matching_features",
+    "align_layers",
+    "no_distill",
+)
+# Flags a resumed run or an evaluated checkpoint restores when they are not given again: the architecture, and
+# these.
+_RESTORED = (
+    *_ARCHITECTURE,
     "epochs",
     "batch_size",
     "lr",
@@ -172,8 +183,6 @@ _RESTORED = (
     "lambda_kl",
     "temperature",
     "verification",
-    "align_layers",
-    "no_distill",
     "no_map",
     "no_latent",
     "median_scaling",
@@ -181,8 +190,6 @@ _RESTORED = (
     "amp",
     "seed",
     "synthetic",
-    "max_disp",
-    "matching_features",
     "teacher_weights",
     "pretrained",
     "num_vis",
@@ -430,24 +437,6 @@ def resolve_args(args: argparse.Namespace, saved: Mapping[str, Any] | None = Non
     return out
 
 
-# What a resumed run cannot change: the architecture (the checkpoint's weights, wrapper and optimizer state are
-# of that network). Flags that are applied on resume: lr, weight decay, epochs (said in the log), and the loss
-# weights, batch size, steps, data options, which are read from args as in a fresh run.
-_ARCHITECTURE = (
-    "mode",
-    "backbone",
-    "teacher_backbone",
-    "preset",
-    "encoder_kwargs",
-    "teacher_kwargs",
-    "img_size",
-    "max_disp",
-    "matching_features",
-    "align_layers",
-    "no_distill",
-)
-
-
 def _check_resume_flags(args: argparse.Namespace, saved: Mapping[str, Any]) -> None:
     """Refuse, with --resume, flags that would silently not apply (the architecture, --weights)."""
     if args.weights is not None:
@@ -686,6 +675,16 @@ def prepare_synthetic(args: argparse.Namespace, rt: Runtime, frames: Mapping[str
         "rgb_size": [h, int(round(w * 1.2))],  # RGB is resized to the thermal size by the reader anyway
         "frames_per_seq": dict(SYNTHETIC_FRAMES if frames is None else frames),
     }
+
+    def write(target: Path, root: Path) -> str:
+        """Write the tree and its marker into ``target``; the log line's account (the tree ends up at ``root``)."""
+        start = time.perf_counter()
+        write_synthetic_ms2(target, seed=spec["seed"], thermal_size=tuple(spec["thermal_size"]),
+                            rgb_size=tuple(spec["rgb_size"]), frames_per_seq=spec["frames_per_seq"])  # fmt: skip
+        (target / SYNTHETIC_MARKER).write_text(json.dumps(spec, indent=1))
+        written = sum(n * (8 if s == "train" else 3) for s, n in spec["frames_per_seq"].items())
+        return f"wrote {written} frames to {root} in {time.perf_counter() - start:.1f} s"
+
     if args.data_root is None:
         source = Path(synthetic_ms2.__file__).read_bytes()
         key = hashlib.sha256(json.dumps(spec, sort_keys=True).encode() + source).hexdigest()[:12]
@@ -695,19 +694,14 @@ def prepare_synthetic(args: argparse.Namespace, rt: Runtime, frames: Mapping[str
             partial = cache / f".{key}.partial-{os.getpid()}"
             shutil.rmtree(partial, ignore_errors=True)
             shutil.rmtree(root, ignore_errors=True)  # a folder without the marker: not a finished tree of ours
-            start = time.perf_counter()
-            write_synthetic_ms2(partial, seed=spec["seed"], thermal_size=tuple(spec["thermal_size"]),
-                                rgb_size=tuple(spec["rgb_size"]), frames_per_seq=spec["frames_per_seq"])  # fmt: skip
-            (partial / SYNTHETIC_MARKER).write_text(json.dumps(spec, indent=1))
+            wrote = write(partial, root)
             try:
                 os.replace(partial, root)
             except OSError:  # another run finished the same tree first: use that one
                 if not (root / SYNTHETIC_MARKER).is_file():
                     raise
                 shutil.rmtree(partial, ignore_errors=True)
-            written = sum(n * (8 if s == "train" else 3) for s, n in spec["frames_per_seq"].items())
-            print(f"synthetic MS^2 tree: wrote {written} frames to {root} in {time.perf_counter() - start:.1f} s "
-                  "(kept for later runs)", flush=True)  # fmt: skip
+            print(f"synthetic MS^2 tree: {wrote} (kept for later runs)", flush=True)
         elif rt.main:
             print(f"synthetic MS^2 tree: reusing {root}", flush=True)
         rt.barrier()
@@ -724,17 +718,7 @@ def prepare_synthetic(args: argparse.Namespace, rt: Runtime, frames: Mapping[str
                     f"--synthetic: {root} already holds a dataset that this script did not write; refusing to "
                     "overwrite it (give an empty or new --data-root)"
                 )
-            start = time.perf_counter()
-            write_synthetic_ms2(
-                root,
-                seed=spec["seed"],
-                thermal_size=tuple(spec["thermal_size"]),
-                rgb_size=tuple(spec["rgb_size"]),
-                frames_per_seq=spec["frames_per_seq"],
-            )
-            marker.write_text(json.dumps(spec, indent=1))
-            written = sum(n * (8 if s == "train" else 3) for s, n in spec["frames_per_seq"].items())
-            print(f"synthetic MS^2 tree: wrote {written} frames to {root} in {time.perf_counter() - start:.1f} s")
+            print(f"synthetic MS^2 tree: {write(root, root)}", flush=True)
     rt.barrier()
     return root
 
@@ -1828,7 +1812,7 @@ def _train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None
         + f"{h}x{w}, {len(train_set)} train / {len(val_set)} val images, {steps_per_epoch} steps x {args.epochs} "
         f"epochs, batch {args.batch_size} x {rt.world} process(es), {rt.device}, {args.workers} loader worker(s) a "
         f"process (preprocessing on the {'device' if args.preprocess == 'device' else 'workers'}, PNGs decoded by "
-        f"{train_set.png_decoder if isinstance(train_set, MS2Dataset) else 'the dataset'}); output {output_dir}"
+        f"{train_set.png_decoder}); output {output_dir}"
     )
     logger = Logger(output_dir, rt, append=ckpt is not None, resume_step=step if ckpt is not None else None)
 
