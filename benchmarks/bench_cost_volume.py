@@ -14,10 +14,10 @@ run, the median forward+backward time, the peak memory of one forward+backward a
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
 
 import torch
+
+import _examples  # noqa: F401  (examples/ on sys.path: the rgbhs package)
 from _measure import (
     human_bytes,
     interleaved_medians,
@@ -27,9 +27,7 @@ from _measure import (
     ratio_cell,
     saved_bytes,
 )
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
-from mscrf import _l1_cost_volume, build_cost_volume  # noqa: E402
+from rgbhs.models.stereo import _l1_cost_volume, build_cost_volume
 
 # (B, C, H, W, bins): the vit_b stereo defaults at 256 x 640, batch 4 (decoder batch 8; stem dims 32, 32, 48),
 # and the --synthetic run at 64 x 160, batch 8 (decoder batch 16; stem dims 16, 16, 24; max_disp 32).

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 
 import torch
+
 from _measure import (
     human_bytes,
     interleaved_medians,
@@ -30,7 +31,6 @@ from _measure import (
     ratio_cell,
     saved_bytes,
 )
-
 from thermo_distill.functional import correlation_loss
 
 SIZES = [(2, 768, 16, 40), (8, 384, 16, 40), (2, 768, 32, 80)]

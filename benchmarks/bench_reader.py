@@ -43,15 +43,14 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
-from _measure import machine_description
 from PIL import Image
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples"))
-
-import ms2  # noqa: E402
-from ms2 import MS2Dataset  # noqa: E402
-
-from thermo_distill.functional import luminance_confidence  # noqa: E402
+import _examples  # noqa: F401  (examples/ on sys.path: the rgbhs package)
+from _measure import machine_description
+from rgbhs.data import layout, ms2, png, transforms
+from rgbhs.data.ms2 import MS2Dataset
+from rgbhs.synthetic.writer import write_synthetic_ms2
+from thermo_distill.functional import luminance_confidence
 
 FLOOR_GOAL, DEVICE_GOAL, SPEEDUP_GOAL = 1.6, 1.3, 2.5
 
@@ -74,27 +73,27 @@ def reference_item(dataset: MS2Dataset, index: int) -> dict[str, Any]:
     size = dataset.img_size
     raw = torch.from_numpy(_read_png_pil(paths["thermal"], "thermal").astype(np.float64))[None]
     raw_width = raw.shape[-1]
-    thermal = {"thermal": ms2.resize_bilinear(raw, size)}
+    thermal = {"thermal": transforms.resize_bilinear(raw, size)}
     if dataset.stereo:
         raw_right = torch.from_numpy(_read_png_pil(paths["thermal_right"], "thermal").astype(np.float64))[None]
-        thermal["thermal_right"] = ms2.resize_bilinear(raw_right, size)
+        thermal["thermal_right"] = transforms.resize_bilinear(raw_right, size)
     rgb = {}
     for key in ("rgb", "rgb_right"):
         if key in paths:
             image = torch.from_numpy(_read_png_pil(paths[key], "rgb")).permute(2, 0, 1).to(torch.float64)
-            rgb[key] = ms2.resize_bilinear(image, size, antialias=True).clamp(0.0, 255.0)
-    depth = torch.from_numpy(_read_png_pil(paths["depth"], "depth").astype(np.float64))[None] / ms2.DEPTH_SCALE
-    depth = ms2.resize_nearest(depth, size)
+            rgb[key] = transforms.resize_bilinear(image, size, antialias=True).clamp(0.0, 255.0)
+    depth = torch.from_numpy(_read_png_pil(paths["depth"], "depth").astype(np.float64))[None] / layout.DEPTH_SCALE
+    depth = transforms.resize_nearest(depth, size)
     baseline, fx_raw = dataset.calib[seq]
     fx = fx_raw * size[1] / raw_width
     if dataset.augment:
         thermal, rgb, depth, zoom = _reference_augment(dataset, thermal, rgb, depth, dataset._generator(index))
         fx *= zoom
     item: dict[str, Any] = {
-        key: ms2.normalize_thermal(value, max_value=dataset.max_thermal) for key, value in thermal.items()
+        key: transforms.normalize_thermal(value, max_value=dataset.max_thermal) for key, value in thermal.items()
     }
     for key, image in rgb.items():
-        item[key] = ms2.normalize_rgb(image)
+        item[key] = transforms.normalize_rgb(image)
         item["confidence" + key.removeprefix("rgb")] = luminance_confidence(image[None].float(), max_value=255.0)[0]
     item["depth"] = depth.to(torch.float32)
     item["baseline"] = torch.tensor(baseline, dtype=torch.float32)
@@ -119,11 +118,11 @@ def _reference_augment(dataset: MS2Dataset, thermal: dict, rgb: dict, depth: tor
     def geometric(image: torch.Tensor, nearest: bool = False) -> torch.Tensor:
         if flip:
             image = image.flip(-1)
-        image = ms2.resize_nearest(image, zoomed) if nearest else ms2.resize_bilinear(image, zoomed)
+        image = transforms.resize_nearest(image, zoomed) if nearest else transforms.resize_bilinear(image, zoomed)
         return image[:, top : top + H, left : left + W]
 
     thermal = {
-        key: geometric(ms2.adjust_thermal(image, brightness, contrast, max_value=dataset.max_thermal))
+        key: geometric(transforms.adjust_thermal(image, brightness, contrast, max_value=dataset.max_thermal))
         for key, image in thermal.items()
     }
     rgb = {key: geometric(image) for key, image in rgb.items()}
@@ -134,7 +133,7 @@ def decode_only(dataset: MS2Dataset, index: int, decoder: str) -> None:
     """Read and decode the item's PNGs, nothing else (no header check, no size check)."""
     for path in dataset.paths(index).values():
         data = path.read_bytes()
-        array, _ = ms2._decode_bytes(data, data[25], decoder)  # data[25]: the IHDR colour type
+        array, _ = png._decode_bytes(data, data[25], decoder)  # data[25]: the IHDR colour type
         if array is None:
             raise RuntimeError(f"cannot decode {path}")
 
@@ -164,8 +163,8 @@ def _ratio(times: dict[str, list[float]], a: str, b: str) -> float:
 
 def _grey(x: torch.Tensor) -> torch.Tensor:
     """ImageNet-normalized RGB back to 0..255 grey levels."""
-    std = torch.tensor(ms2.IMAGENET_STD).view(3, 1, 1)
-    mean = torch.tensor(ms2.IMAGENET_MEAN).view(3, 1, 1)
+    std = torch.tensor(transforms.IMAGENET_STD).view(3, 1, 1)
+    mean = torch.tensor(transforms.IMAGENET_MEAN).view(3, 1, 1)
     return (x.double() * std + mean) * 255
 
 
@@ -180,7 +179,7 @@ def parity(datasets: dict[str, MS2Dataset], indices: list[int]) -> dict[str, flo
     for index in indices:
         new, old = reader[index], reference_item(reader, index)
         raw = [device[index]]
-        batch = ms2.preprocess_batch(torch.utils.data.default_collate(raw))
+        batch = transforms.preprocess_batch(torch.utils.data.default_collate(raw))
         for key in new:
             if not isinstance(new[key], torch.Tensor):
                 continue
@@ -211,8 +210,6 @@ def main(argv: list[str] | None = None) -> int:
     temp = None
     root = args.root
     if root is None or not (root / "train_list.txt").is_file():
-        from synthetic_ms2 import write_synthetic_ms2
-
         if root is None:
             temp = tempfile.TemporaryDirectory(prefix="bench_reader_")
             root = Path(temp.name)
@@ -230,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         ("eval mono, no RGB", dict(augment=False, stereo=False, with_rgb=False)),
         ("eval stereo, no RGB", dict(augment=False, stereo=True, with_rgb=False)),
     ]
-    decoders = ["opencv"] + (["wuffs"] if ms2._wuffs_module() is not None else [])
+    decoders = ["opencv"] + (["wuffs"] if png._wuffs_module() is not None else [])
     print(f"PNG decoders: {', '.join(decoders)}" + ("" if "wuffs" in decoders else " (pywuffs is not installed)"))
     rows, differences = [], {}
     for name, options in cases:

@@ -30,8 +30,8 @@ import time
 from collections.abc import Callable
 
 import torch
-from _measure import machine_description, sync
 
+from _measure import machine_description, sync
 from thermo_distill.supervision import HierarchicalSupervision
 
 TRAIN_GOAL, INFERENCE_GOAL = 1.10, 1.02

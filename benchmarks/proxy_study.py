@@ -37,18 +37,19 @@ from typing import Any
 if __name__ == "__main__":
     os.environ.setdefault("GOMP_SPINCOUNT", "1000")  # see examples/train_ms2.py
 
-import torch  # noqa: E402
-from torch import Tensor, nn  # noqa: E402
-from torch.utils.data import DistributedSampler, Subset  # noqa: E402
+import torch
+from torch import Tensor, nn
+from torch.utils.data import DistributedSampler, Subset
 
-_ROOT = Path(__file__).resolve().parent.parent
-for _path in (str(_ROOT / "examples"), str(_ROOT)):
-    if _path not in sys.path:
-        sys.path.insert(0, _path)
-
-import pretrain_teacher  # noqa: E402
-import train_ms2  # noqa: E402
-from mscrf import build_mscrf, load_encoder_weights  # noqa: E402
+import _examples  # noqa: F401  (examples/ on sys.path: the rgbhs package)
+from rgbhs import build, cli, runtime
+from rgbhs import config as run_config
+from rgbhs import evaluate as evaluation
+from rgbhs.data import loader as data_loader
+from rgbhs.models.mscrf import build_mscrf
+from rgbhs.synthetic import prepare
+from rgbhs.synthetic import teacher as pretraining
+from thermo_distill.weights import load_encoder_weights
 
 __all__ = ["CONDITIONS", "FRACTION_CONDITIONS", "linear_cka", "main", "merge_results", "report", "run_study"]
 
@@ -152,7 +153,7 @@ def _args(
         str(teacher),
         *flags,
     ]
-    return train_ms2.resolve_args(train_ms2.build_parser().parse_args(argv))
+    return cli.resolve_args(cli.build_parser().parse_args(argv))
 
 
 def train_one(
@@ -165,28 +166,28 @@ def train_one(
     teacher_path: Path,
     init_state: Mapping[str, Tensor],
     tests: Mapping[str, Mapping[str, Tensor]],
-    rt: train_ms2.Runtime,
+    rt: runtime.Runtime,
 ) -> dict[str, Any]:
     """Train one condition on one seed's tree from the seed's shared init; metrics and diagnostics."""
     _, init, flags = CONDITIONS[condition]
     args = _args(root, protocol, seed, flags, teacher_path)
     distill = not args.no_distill
-    train_ms2.seed_everything(seed)
-    model = build_mscrf(train_ms2.model_config(args))
+    runtime.seed_everything(seed)
+    model = build_mscrf(build.model_config(args))
     model.load_state_dict(init_state)
     if init == "teacher":
         load_encoder_weights(model.encoder, teacher_path)
     hs = None
     if distill:
-        teacher = train_ms2.build_teacher(args, model.config)
-        hs = train_ms2.build_supervision(args, teacher, model)
-    net = train_ms2.TrainNet(model, hs, stereo=False)
+        teacher = build.build_teacher(args, model.config)
+        hs = build.build_supervision(args, teacher, model)
+    net = build.TrainNet(model, hs, stereo=False)
 
-    full = train_ms2.make_dataset(args, root, "train", train=True, with_rgb=distill)
+    full = data_loader.make_dataset(args, root, "train", train=True, with_rgb=distill)
     step_every = round(1 / fraction)
     train_set = full if step_every == 1 else Subset(full, list(range(0, len(full), step_every)))
     sampler = DistributedSampler(train_set, num_replicas=1, rank=0, shuffle=True, seed=seed, drop_last=True)
-    loader = train_ms2.make_loader(train_set, args, rt, train=True, sampler=sampler)
+    loader = data_loader.make_loader(train_set, args, rt, train=True, sampler=sampler)
     total = int(protocol["steps"])
     params = [p for p in net.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
@@ -222,13 +223,13 @@ def train_one(
     train_s = time.perf_counter() - start
     if hs is not None:
         hs.remove()
-    results, _ = train_ms2.evaluate_tests(model, args, rt, root, None, Path(os.devnull))
+    results, _ = evaluation.evaluate_tests(model, args, rt, root, None, Path(os.devnull))
     tenth = max(1, total // 10)
     curve = {
         k: [statistics.fmean(h[k] for h in history[:tenth]), statistics.fmean(h[k] for h in history[-tenth:])]
         for k in history[0]
     }
-    teacher_enc = train_ms2.build_teacher(args, model.config) if not distill else hs._teacher  # noqa: SLF001
+    teacher_enc = build.build_teacher(args, model.config) if not distill else hs._teacher  # noqa: SLF001
     return {
         "condition": condition,
         "fraction": fraction,
@@ -244,10 +245,10 @@ def train_one(
     }
 
 
-def _load_tests(args: argparse.Namespace, root: Path, rt: train_ms2.Runtime) -> dict[str, dict[str, Tensor]]:
+def _load_tests(args: argparse.Namespace, root: Path, rt: runtime.Runtime) -> dict[str, dict[str, Tensor]]:
     tests = {}
-    for split, _ in train_ms2.TEST_SPLITS:
-        ds = train_ms2.make_dataset(args, root, split, train=False, with_rgb=True)
+    for split, _ in run_config.TEST_SPLITS:
+        ds = data_loader.make_dataset(args, root, split, train=False, with_rgb=True)
         items = [ds[i] for i in range(len(ds))]
         tests[split] = {k: torch.stack([it[k] for it in items]) for k in ("thermal", "rgb", "confidence")}
     return tests
@@ -267,11 +268,11 @@ def run_study(protocol: Mapping[str, Any], out: Path, *, teacher: Path | None = 
     data = json.loads(path.read_text()) if path.is_file() else {"protocol": dict(protocol), "runs": {}, "init": {}}
     if data["protocol"] != dict(protocol):
         raise ValueError(f"{path} holds another protocol ({data['protocol']}); give another --out or delete it")
-    rt = train_ms2.Runtime()
+    rt = runtime.Runtime()
     study_start = time.perf_counter()
     if teacher is None:
-        config = pretrain_teacher.TeacherConfig.from_dict(protocol["teacher"])
-        teacher, info = pretrain_teacher.cached_teacher(config, protocol["teacher_cache"], log=log)
+        config = pretraining.TeacherConfig.from_dict(protocol["teacher"])
+        teacher, info = pretraining.cached_teacher(config, protocol["teacher_cache"], log=log)
         data["teacher"] = {"path": str(teacher), "quality": info["quality"], "seconds": info["seconds"]}
     else:
         data["teacher"] = {"path": str(teacher)}
@@ -283,13 +284,13 @@ def run_study(protocol: Mapping[str, Any], out: Path, *, teacher: Path | None = 
             continue
         root = out / f"tree_seed{seed}"
         base_args = _args(root, protocol, seed, ("--no-distill",), teacher)
-        train_ms2.prepare_synthetic(base_args, rt, frames=protocol["frames"])
+        prepare.prepare_synthetic(base_args, rt, frames=protocol["frames"])
         tests = _load_tests(base_args, root, rt)
-        train_ms2.seed_everything(seed)
-        init_model = build_mscrf(train_ms2.model_config(base_args))
+        runtime.seed_everything(seed)
+        init_model = build_mscrf(build.model_config(base_args))
         init_state = {k: v.clone() for k, v in init_model.state_dict().items()}
         if str(seed) not in data["init"]:  # alignment before training, for both encoder inits
-            teacher_enc = train_ms2.build_teacher(base_args, init_model.config)
+            teacher_enc = build.build_teacher(base_args, init_model.config)
             before = {"random": alignment(init_model.encoder, teacher_enc, tests)}
             load_encoder_weights(init_model.encoder, teacher)
             before["teacher"] = alignment(init_model.encoder, teacher_enc, tests)
@@ -504,14 +505,14 @@ def default_protocol() -> dict[str, Any]:
     return {
         "img_size": [64, 160],
         "batch_size": 8,
-        "lr": train_ms2.SYNTHETIC_CONFIG["lr"],
+        "lr": run_config.SYNTHETIC_CONFIG["lr"],
         "steps": 200,
         "seeds": [0, 1, 2],
         "conditions": list(CONDITIONS),
         "fractions": [0.25, 0.5],
-        "frames": dict(train_ms2.SYNTHETIC_FRAMES),
-        "teacher": pretrain_teacher.TeacherConfig().to_dict(),
-        "teacher_cache": str(train_ms2.SYNTHETIC_TEACHER_CACHE),
+        "frames": dict(prepare.SYNTHETIC_FRAMES),
+        "teacher": pretraining.TeacherConfig().to_dict(),
+        "teacher_cache": str(prepare.SYNTHETIC_TEACHER_CACHE),
     }
 
 

@@ -40,11 +40,7 @@ try:
 except ImportError as err:  # pragma: no cover - lightning is in the test extra
     raise ImportError("examples/lightning_rgbhs.py needs lightning: pip install 'thermo-distill[test]'") from err
 
-_EXAMPLES = str(Path(__file__).resolve().parent)
-if _EXAMPLES not in sys.path:
-    sys.path.insert(0, _EXAMPLES)
-
-from thermo_distill import HierarchicalSupervision  # noqa: E402
+from thermo_distill import HierarchicalSupervision
 
 __all__ = ["RGBHSDepthModule", "TinyDepthNet", "random_pairs"]
 
@@ -86,8 +82,8 @@ class RGBHSDepthModule(L.LightningModule):
     Args:
         embed_dim, depth: the student encoder; teacher_dim: the teacher's width (projectors when different).
         img_size: the training image size; lr: AdamW learning rate.
-        teacher_weights: a teacher weights file or folder (``encoder_weights.load_encoder_weights``); None keeps a
-            random teacher (tests).
+        teacher_weights: a teacher weights file or folder (``thermo_distill.weights.load_encoder_weights``); None
+            keeps a random teacher (tests).
     """
 
     def __init__(
@@ -104,7 +100,7 @@ class RGBHSDepthModule(L.LightningModule):
         self.model = TinyDepthNet(embed_dim, depth, img_size)
         teacher = _vit(teacher_dim, depth, img_size)
         if teacher_weights is not None:
-            from encoder_weights import load_encoder_weights
+            from thermo_distill.weights import load_encoder_weights
 
             print(load_encoder_weights(teacher, teacher_weights))
         self.hs = HierarchicalSupervision(teacher, self.model.encoder)  # in __init__: see the module docstring

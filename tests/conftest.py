@@ -1,16 +1,10 @@
-"""Shared test set-up: the example modules (``examples/*.py``) importable, and a one-thread fixture."""
+"""Shared test set-up: a one-thread fixture. (``examples/`` and ``benchmarks/`` are importable through pytest's
+``pythonpath`` setting in pyproject.toml: the reference application is ``rgbhs``.)"""
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
 import torch
-
-_EXAMPLES = str(Path(__file__).resolve().parent.parent / "examples")
-if _EXAMPLES not in sys.path:
-    sys.path.insert(0, _EXAMPLES)
 
 
 @pytest.fixture(scope="module")

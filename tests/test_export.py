@@ -22,10 +22,11 @@ import torch
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
-import export  # noqa: E402
-import predict  # noqa: E402
-import train_ms2  # noqa: E402
-from mscrf import MSCRFConfig, build_mscrf  # noqa: E402
+from rgbhs import checkpoint as ckpts  # noqa: E402
+from rgbhs import export, export_cli, predict  # noqa: E402
+from rgbhs import run as train_ms2  # noqa: E402
+from rgbhs.models.config import MSCRFConfig  # noqa: E402
+from rgbhs.models.mscrf import build_mscrf  # noqa: E402
 
 NET = (32, 64)
 PARITY = re.compile(r"parity (.+?) vs eager PyTorch .*?depth max abs (\S+) m, max rel (\S+)(.*)-> (OK|FAILED)")
@@ -44,14 +45,14 @@ def _student(path: Path, stereo: bool) -> Path:
     mode = "stereo" if stereo else "mono"
     settings = {"depth_folder": "depth_filtered", "median_scaling": False, "seed": 0, "synthetic": True}
     args = types.SimpleNamespace(mode=mode, img_size=NET, **settings)
-    torch.save(train_ms2.student_checkpoint(model.eval(), args, {"epoch": 1}), path)
+    torch.save(ckpts.student_checkpoint(model.eval(), args, {"epoch": 1}), path)
     return path
 
 
 def _run(argv: list[str]) -> tuple[int, str]:
     buffer = io.StringIO()
     with contextlib.redirect_stdout(buffer):
-        status = export.main(argv)
+        status = export_cli.main(argv)
     return status, buffer.getvalue()
 
 

@@ -5,11 +5,14 @@ from __future__ import annotations
 import pytest
 import torch
 
+from thermo_distill.weights import load_encoder_weights
+
 L = pytest.importorskip("lightning")
 pytest.importorskip("timm")
 
-from lightning_rgbhs import RGBHSDepthModule, random_pairs  # noqa: E402  (examples/ is on sys.path)
 from torch.utils.data import DataLoader  # noqa: E402
+
+from lightning_rgbhs import RGBHSDepthModule, random_pairs  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -71,7 +74,6 @@ def test_fit_save_load_resume(tmp_path):
 
 def test_checkpoint_encoder_loads_with_the_strict_loader(tmp_path):
     """The Lightning checkpoint (keys model.encoder.*) is a --weights file for train_ms2.py / load_encoder_weights."""
-    from encoder_weights import load_encoder_weights
 
     module = RGBHSDepthModule()
     trainer = _trainer(1)

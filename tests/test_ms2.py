@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import re
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,10 +10,8 @@ import pytest
 import torch
 from PIL import Image
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples"))
-
-import ms2  # noqa: E402
-from ms2 import MS2Dataset  # noqa: E402
+from rgbhs.data import layout, ms2, png, transforms
+from rgbhs.data.ms2 import MS2Dataset
 
 RAW_SIZE = (8, 12)  # thermal and depth PNGs (H, W)
 RGB_SIZE = (6, 10)
@@ -136,7 +133,7 @@ def _confidence_reference(rgb: np.ndarray) -> float:
 def test_split_file_is_stripped_with_or_without_final_newline(tmp_path: Path, text: str) -> None:
     path = tmp_path / "train_list.txt"
     path.write_bytes(text.encode())
-    assert ms2.read_split_file(path) == ["a", "b"]
+    assert layout.read_split_file(path) == ["a", "b"]
 
 
 @pytest.mark.parametrize("final_newline", [True, False])
@@ -189,7 +186,7 @@ def test_thermal_and_rgb_preprocessing_match_numpy_reference(tree: Tree, img_siz
         expected = _thermal_reference(tree.thermal[(seq, frame, side)], img_size)
         np.testing.assert_allclose(item[key].numpy(), expected, atol=1e-5)
     if img_size == RGB_SIZE:  # antialiasing changes nothing without a resize: compare exactly
-        mean, std = np.array(ms2.IMAGENET_MEAN)[:, None, None], np.array(ms2.IMAGENET_STD)[:, None, None]
+        mean, std = np.array(transforms.IMAGENET_MEAN)[:, None, None], np.array(transforms.IMAGENET_STD)[:, None, None]
         rgb = tree.rgb[(seq, frame, "img_left")].transpose(2, 0, 1).astype(np.float64)
         np.testing.assert_allclose(item["rgb"].numpy(), (rgb / 255 - mean) / std, atol=1e-6)
     assert item["rgb"].shape == item["rgb_right"].shape == (3, *img_size)
@@ -200,7 +197,7 @@ def test_rgb_at_thermal_size_imagenet_normalized_and_confidence(tmp_path: Path) 
     dataset = MS2Dataset(tmp_path, "train", img_size=RGB_SIZE, stereo=True)
     item = dataset[0]
     seq = tree.seq()
-    mean, std = np.array(ms2.IMAGENET_MEAN)[:, None, None], np.array(ms2.IMAGENET_STD)[:, None, None]
+    mean, std = np.array(transforms.IMAGENET_MEAN)[:, None, None], np.array(transforms.IMAGENET_STD)[:, None, None]
     for key, side in (("rgb", "img_left"), ("rgb_right", "img_right")):
         rgb = tree.rgb[(seq, "000000", side)].transpose(2, 0, 1).astype(np.float64)
         assert item[key].dtype == torch.float32
@@ -215,13 +212,13 @@ def test_rgb_downscale_is_antialiased(tmp_path: Path) -> None:
     mean of 2 pixels and alias the 1.9x MS^2 downscale). The resize is uint8 to uint8: within one grey level."""
     Tree(tmp_path)
     dataset = MS2Dataset(tmp_path, "train", img_size=(RGB_SIZE[0] // 2, RGB_SIZE[1] // 2))
-    rgb = ms2.read_png(dataset.paths(0)["rgb"], "rgb").transpose(2, 0, 1).astype(np.float64)
+    rgb = png.read_png(dataset.paths(0)["rgb"], "rgb").transpose(2, 0, 1).astype(np.float64)
     kernel = np.array([1.0, 3.0, 3.0, 1.0]) / 8
     # Output (i, j) covers input rows 2i-1 .. 2i+2; keep the interior where the kernel is whole.
     rows = np.stack([rgb[:, 2 * i - 1 : 2 * i + 3] for i in range(1, RGB_SIZE[0] // 2 - 1)], axis=1)
     reference = np.einsum("r,cirw->ciw", kernel, rows)
     reference = np.stack([reference[..., 2 * j - 1 : 2 * j + 3] @ kernel for j in range(1, RGB_SIZE[1] // 2 - 1)], -1)
-    mean, std = np.array(ms2.IMAGENET_MEAN)[:, None, None], np.array(ms2.IMAGENET_STD)[:, None, None]
+    mean, std = np.array(transforms.IMAGENET_MEAN)[:, None, None], np.array(transforms.IMAGENET_STD)[:, None, None]
     got = dataset[0]["rgb"].numpy()[:, 1:-1, 1:-1] * std + mean
     np.testing.assert_allclose(got * 255, reference, atol=1.0)
     assert np.abs(got * 255 - np.round(got * 255)).max() < 1e-3  # whole grey levels
@@ -251,9 +248,9 @@ def test_depth_folder_is_a_parameter(tree: Tree) -> None:
 
 
 def test_calibration_baseline_and_fx_scaled_to_image_width(tree: Tree) -> None:
-    calib = ms2.read_calib(tree.root / "sync_data" / tree.seq() / "calib.npy")
+    calib = layout.read_calib(tree.root / "sync_data" / tree.seq() / "calib.npy")
     assert set(_calib()) <= set(calib)
-    assert ms2.calib_baseline_fx(calib) == pytest.approx((0.3039, FX))
+    assert layout.calib_baseline_fx(calib) == pytest.approx((0.3039, FX))
     for img_size in (RAW_SIZE, (8, 30), (4, 6)):
         item = MS2Dataset(tree.root, "train", img_size=img_size)[0]
         assert item["baseline"].dtype == torch.float32 and item["baseline"].shape == ()
@@ -309,13 +306,15 @@ def test_default_collate_batches_items(tree: Tree) -> None:
 
 def test_adjust_thermal_formula_and_normalization_invariance() -> None:
     raw = torch.tensor(np.random.default_rng(0).uniform(3000, 6000, size=(1, 7, 9)))
-    out = ms2.adjust_thermal(raw, 250.0, 1.3)
+    out = transforms.adjust_thermal(raw, 250.0, 1.3)
     mean = raw.numpy().mean()
     np.testing.assert_allclose(out.numpy(), (raw.numpy() - mean) * 1.3 + mean + 250.0)
-    clipped = ms2.adjust_thermal(raw, 20000.0, 1.0)
+    clipped = transforms.adjust_thermal(raw, 20000.0, 1.0)
     assert torch.all(clipped == 2**14)
     # The per-image percentile min-max undoes positive affine changes of the counts (as in MSCRF).
-    np.testing.assert_allclose(ms2.normalize_thermal(out).numpy(), ms2.normalize_thermal(raw).numpy(), atol=1e-5)
+    np.testing.assert_allclose(
+        transforms.normalize_thermal(out).numpy(), transforms.normalize_thermal(raw).numpy(), atol=1e-5
+    )
 
 
 def _edge_tree(root: Path, size: tuple[int, int] = (16, 40), frames: int = 6) -> None:
@@ -326,7 +325,7 @@ def _edge_tree(root: Path, size: tuple[int, int] = (16, 40), frames: int = 6) ->
     rgb = np.repeat(np.where(cols < 15, 20, 230).astype(np.uint8)[..., None], 3, axis=-1)
     depth = np.where(cols < 15, 10 * 256, 20 * 256).astype(np.uint16)
     depth[:, 30:] = 0
-    for split in ms2.SPLITS:
+    for split in layout.SPLITS:
         (root / f"{split}_list.txt").write_text("_seq\n")
     sync = root / "sync_data" / "_seq"
     sync.mkdir(parents=True)
@@ -541,12 +540,12 @@ def test_unexpected_bit_depth_is_named(tree: Tree, key: str, array: np.ndarray, 
 
 def test_read_png_returns_documented_dtypes(tree: Tree) -> None:
     paths = MS2Dataset(tree.root, "train", img_size=RAW_SIZE).paths(0)
-    thermal, rgb, depth = (ms2.read_png(paths[k], k) for k in ("thermal", "rgb", "depth"))
+    thermal, rgb, depth = (png.read_png(paths[k], k) for k in ("thermal", "rgb", "depth"))
     assert thermal.dtype == np.uint16 and thermal.shape == RAW_SIZE
     assert rgb.dtype == np.uint8 and rgb.shape == (*RGB_SIZE, 3)
     np.testing.assert_array_equal(depth, tree.depth[(tree.seq(), "000000")])
     with pytest.raises(ValueError, match="kind must be one of"):
-        ms2.read_png(paths["rgb"], "nir")
+        png.read_png(paths["rgb"], "nir")
 
 
 def test_bad_arguments_are_rejected(tree: Tree) -> None:
@@ -665,12 +664,14 @@ def test_frame_file_with_an_upper_case_or_no_name_is_refused_by_name(tree: Tree,
 # --------------------------------------------------------------------------------------------- speed paths
 
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
-from bench_reader import reference_item  # noqa: E402  (the previous float64 reader, kept as the reference)
+from bench_reader import reference_item  # the previous float64 reader, kept as the reference  # noqa: E402
 
 
 def _grey_levels(x: torch.Tensor) -> torch.Tensor:
-    std, mean = torch.tensor(ms2.IMAGENET_STD).view(3, 1, 1), torch.tensor(ms2.IMAGENET_MEAN).view(3, 1, 1)
+    std, mean = (
+        torch.tensor(transforms.IMAGENET_STD).view(3, 1, 1),
+        torch.tensor(transforms.IMAGENET_MEAN).view(3, 1, 1),
+    )
     return (x.double() * std + mean) * 255
 
 
@@ -721,7 +722,7 @@ def test_device_preprocessing_equals_the_worker_side(
     raw = torch.utils.data.default_collate([device[i] for i in range(4)])
     assert raw["thermal"].shape == (4, 1, *img_size) and raw["thermal"].dtype == torch.float32
     assert raw["rgb"].dtype == torch.uint8 and "confidence" not in raw
-    batch = ms2.preprocess_batch(raw)  # the training device here is the CPU
+    batch = transforms.preprocess_batch(raw)  # the training device here is the CPU
     expected = torch.utils.data.default_collate([worker[i] for i in range(4)])
     assert set(batch) == set(expected)
     for key, value in expected.items():
@@ -735,7 +736,7 @@ def test_device_preprocessing_equals_the_worker_side(
 def test_preprocess_batch_refuses_a_worker_side_batch(tree: Tree) -> None:
     batch = torch.utils.data.default_collate([MS2Dataset(tree.root, "train", img_size=RAW_SIZE)[0]])
     with pytest.raises(ValueError, match="preprocess='device'"):
-        ms2.preprocess_batch(batch)
+        transforms.preprocess_batch(batch)
     with pytest.raises(ValueError, match="preprocess must be one of"):
         MS2Dataset(tree.root, "train", preprocess="gpu")
 
@@ -751,15 +752,15 @@ def test_thermal_normalization_equals_numpy_percentiles(shape: tuple[int, int]) 
     span = clipped.max() - clipped.min()
     unit = (clipped - clipped.min()) / span if span > 0 else np.zeros_like(x)
     expected = (unit - 0.45) / 0.225
-    np.testing.assert_allclose(ms2._normalize_thermal_np(raw), expected, atol=1e-5)
+    np.testing.assert_allclose(transforms.normalize_thermal_np(raw), expected, atol=1e-5)
     counts = np.round(raw).astype(np.uint16)  # integer counts (an image at the PNG size): the lookup-table path
     c = counts.astype(np.float64)
     low_c, high_c = np.percentile(c, [1, 99])
     clipped_c = np.clip(c, low_c, high_c)
     span_c = clipped_c.max() - clipped_c.min()
     unit_c = (clipped_c - clipped_c.min()) / span_c if span_c > 0 else np.zeros_like(c)
-    np.testing.assert_allclose(ms2._normalize_counts_np(counts), (unit_c - 0.45) / 0.225, atol=1e-6)
-    batch = ms2.normalize_thermal_batch(torch.from_numpy(np.stack([raw, raw[::-1].copy()]))[:, None])
+    np.testing.assert_allclose(transforms._normalize_counts_np(counts), (unit_c - 0.45) / 0.225, atol=1e-6)
+    batch = transforms.normalize_thermal_batch(torch.from_numpy(np.stack([raw, raw[::-1].copy()]))[:, None])
     np.testing.assert_allclose(batch[0, 0].numpy(), expected, atol=1e-5)
     assert batch.shape == (2, 3, *shape)
 
@@ -795,4 +796,4 @@ def test_set_epoch_reaches_persistent_workers(tmp_path: Path) -> None:
 def test_histogram_select_equals_the_sorted_order(values: np.ndarray, bins: int) -> None:
     flat = values.astype(np.float32)
     ranks = sorted({0, flat.size // 3, flat.size - 1, min(1, flat.size - 1)})
-    assert ms2._order_statistics(flat, ranks, bins=bins) == [float(np.sort(flat)[r]) for r in ranks]
+    assert transforms._order_statistics(flat, ranks, bins=bins) == [float(np.sort(flat)[r]) for r in ranks]

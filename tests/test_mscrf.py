@@ -11,24 +11,12 @@ import torch.nn.functional as F
 
 timm = pytest.importorskip("timm")
 
-from mscrf import (  # noqa: E402  (examples/ is put on sys.path by conftest.py)
-    MSCRF,
-    PRESETS,
-    CRFBlock,
-    MatchingStem,
-    MSCRFConfig,
-    MSCRFStereo,
-    build_cost_volume,
-    build_mscrf,
-    default_layers,
-    depth_to_disparity,
-    disparity_to_depth,
-    load_encoder_weights,
-    mono_stereo_loss,
-    silog_loss,
-    soft_argmin,
-    stereo_loss,
-)
+from rgbhs.models.config import PRESETS, MSCRFConfig, default_layers  # noqa: E402
+from rgbhs.models.crf import CRFBlock, MatchingStem  # noqa: E402
+from rgbhs.models.losses import mono_stereo_loss, silog_loss, stereo_loss  # noqa: E402
+from rgbhs.models.mscrf import MSCRF, MSCRFStereo, build_mscrf  # noqa: E402
+from rgbhs.models.stereo import build_cost_volume, depth_to_disparity, disparity_to_depth, soft_argmin  # noqa: E402
+from thermo_distill.weights import load_encoder_weights  # noqa: E402
 
 H, W = 64, 160
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import io
 import re
-import sys
 import zlib
 from pathlib import Path
 
@@ -19,13 +18,11 @@ import pytest
 import torch
 from PIL import Image
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples"))
+from rgbhs.data import png
+from rgbhs.data.ms2 import MS2Dataset
+from rgbhs.synthetic.writer import write_synthetic_ms2
 
-import ms2  # noqa: E402
-from ms2 import MS2Dataset  # noqa: E402
-from synthetic_ms2 import write_synthetic_ms2  # noqa: E402
-
-needs_wuffs = pytest.mark.skipif(ms2._wuffs_module() is None, reason="pywuffs (the fast-png extra) not installed")
+needs_wuffs = pytest.mark.skipif(png._wuffs_module() is None, reason="pywuffs (the fast-png extra) not installed")
 
 
 def _pillow_png(array: np.ndarray, **options) -> bytes:
@@ -76,20 +73,20 @@ def _chunks(data: bytes) -> list[tuple[bytes, int, int]]:
 
 def test_resolve_names_the_choices_on_a_wrong_name() -> None:
     with pytest.raises(ValueError, match=re.escape("('auto', 'wuffs', 'opencv')") + ".*'libpng'"):
-        ms2.resolve_png_decoder("libpng")
-    assert ms2.resolve_png_decoder("opencv") == "opencv"
+        png.resolve_png_decoder("libpng")
+    assert png.resolve_png_decoder("opencv") == "opencv"
 
 
 def test_without_pywuffs_auto_is_opencv_and_wuffs_says_how_to_install(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setitem(ms2._WUFFS, "module", None)
-    assert ms2.resolve_png_decoder("auto") == "opencv"
+    monkeypatch.setitem(png._WUFFS, "module", None)
+    assert png.resolve_png_decoder("auto") == "opencv"
     with pytest.raises(ValueError, match=re.escape("pip install 'thermo-distill[fast-png]'")):
-        ms2.resolve_png_decoder("wuffs")
+        png.resolve_png_decoder("wuffs")
 
 
 @needs_wuffs
 def test_auto_is_wuffs_when_installed() -> None:
-    assert ms2.resolve_png_decoder("auto") == "wuffs"
+    assert png.resolve_png_decoder("auto") == "wuffs"
 
 
 def test_dataset_refuses_an_unknown_decoder(tmp_path: Path) -> None:
@@ -129,7 +126,7 @@ def _variants() -> list[tuple[str, str, bytes]]:
 def test_wuffs_and_opencv_decode_the_same_array(tmp_path: Path, name: str, kind: str, data: bytes) -> None:
     path = tmp_path / "image.png"
     path.write_bytes(data)
-    wuffs, opencv = (ms2.read_png(path, kind, decoder=d) for d in ("wuffs", "opencv"))
+    wuffs, opencv = (png.read_png(path, kind, decoder=d) for d in ("wuffs", "opencv"))
     assert wuffs.dtype == opencv.dtype and wuffs.shape == opencv.shape
     np.testing.assert_array_equal(wuffs, opencv)
     if name.startswith("rgba"):  # the alpha channel is dropped, not composited over a background
@@ -151,7 +148,7 @@ def test_interlaced_pngs_are_read(tmp_path: Path, decoder: str, kind: str) -> No
     path = tmp_path / "interlaced.png"
     path.write_bytes(_interlaced_png(array))
     assert path.read_bytes()[28] == 1  # the IHDR interlace method: Adam7
-    np.testing.assert_array_equal(ms2.read_png(path, kind, decoder=decoder), array)
+    np.testing.assert_array_equal(png.read_png(path, kind, decoder=decoder), array)
 
 
 @needs_wuffs
@@ -205,4 +202,4 @@ def test_a_damaged_png_is_an_error_naming_the_file(tmp_path: Path, decoder: str,
     path = tmp_path / "damaged.png"
     path.write_bytes(_damaged(_opencv_png(image.astype(np.uint16), 6), where))
     with pytest.raises(ValueError, match=re.escape(f"cannot read PNG {path}")):
-        ms2.read_png(path, "thermal", decoder=decoder)
+        png.read_png(path, "thermal", decoder=decoder)

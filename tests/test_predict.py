@@ -15,16 +15,19 @@ import types
 from pathlib import Path
 
 import numpy as np
-import predict
 import pytest
 import torch
 import torch.nn.functional as F
-import train_ms2
-from figures import abs_rel_map, evaluation_figure, prediction_figure
-from ms2 import MS2Dataset, read_png
-from mscrf import MSCRFConfig, build_mscrf
 from PIL import Image
-from synthetic_ms2 import write_synthetic_ms2
+
+from rgbhs import checkpoint as ckpts
+from rgbhs import predict, predict_io, visuals
+from rgbhs.data.ms2 import MS2Dataset
+from rgbhs.data.png import read_png
+from rgbhs.figures import abs_rel_map, evaluation_figure, prediction_figure
+from rgbhs.models.config import MSCRFConfig
+from rgbhs.models.mscrf import build_mscrf
+from rgbhs.synthetic.writer import write_synthetic_ms2
 
 NET = (32, 64)
 RAW = (40, 88)
@@ -52,7 +55,7 @@ def _student(path: Path, stereo: bool) -> Path:
         seed=0,
         synthetic=True,
     )
-    torch.save(train_ms2.student_checkpoint(model, args, {"epoch": 1}), path)
+    torch.save(ckpts.student_checkpoint(model, args, {"epoch": 1}), path)
     return path
 
 
@@ -115,7 +118,7 @@ def test_mono_folder_writes_png_npy_vis_at_the_input_size(tree: Path, mono_ckpt:
 
 def test_preprocess_is_the_training_readers(tree: Path):
     dataset = MS2Dataset(tree, "val", img_size=NET, with_rgb=False, sample_step=1)
-    raw = predict.read_thermal(dataset.paths(0)["thermal"])
+    raw = predict_io.read_thermal(dataset.paths(0)["thermal"])
     assert torch.equal(predict.preprocess(raw, NET), dataset[0]["thermal"])
 
 
@@ -131,7 +134,7 @@ def test_tiff_npy_and_glob_inputs_give_the_png_result(tree: Path, mono_ckpt: Pat
     want = np.load(tmp_path / "png" / f"{src.stem}_depth.npy")
     for name in ("a", "b"):
         assert np.array_equal(
-            predict.read_thermal(tmp_path / "other" / f"{name}.{'tif' if name == 'a' else 'npy'}"), counts
+            predict_io.read_thermal(tmp_path / "other" / f"{name}.{'tif' if name == 'a' else 'npy'}"), counts
         )
         # Batch 2 here, batch 1 above: the same numbers up to float32 rounding of batched kernels.
         np.testing.assert_allclose(np.load(tmp_path / "o" / f"{name}_depth.npy"), want, rtol=1e-5, atol=1e-5)
@@ -148,7 +151,7 @@ def test_eight_bit_input_is_refused_unless_said(mono_ckpt: Path, tmp_path: Path,
     run([*argv, "--input-bits", "8", "--save", "npy"])
     assert np.load(tmp_path / "out" / "eight_depth.npy").shape == RAW
     with pytest.raises(ValueError, match="is a 16-bit image"):  # and --input-bits 8 on raw 16-bit counts
-        predict.read_thermal(_write16(tmp_path / "raw16.png"), input_bits=8)
+        predict_io.read_thermal(_write16(tmp_path / "raw16.png"), input_bits=8)
 
 
 def _write16(path: Path) -> Path:
@@ -227,7 +230,7 @@ def test_stereo_refuses_unpaired_names_and_missing_calibration(tree: Path, stere
 
 def test_depth_png_convention():
     depth = np.array([[0.0, 1e-3, 1.0, 17.3, 80.0, 300.0]])
-    png = predict.depth_to_png(depth)
+    png = predict_io.depth_to_png(depth)
     assert png.dtype == np.uint16 and png.tolist() == [[1, 1, 256, round(17.3 * 256), 80 * 256, 65535]]
 
 
@@ -281,8 +284,8 @@ def test_save_visual_reads_the_rgb_and_confidence_of_training(tree: Path, tmp_pa
     with_rgb = MS2Dataset(tree, "val", img_size=NET, with_rgb=True)
     batch = torch.utils.data.default_collate([evaluated[0], evaluated[1]])
     pred = batch["depth"] * 1.1 + 0.5
-    source = train_ms2.VisualRGB(evaluated)
-    info = train_ms2.save_visual(tmp_path / "v.png", batch, pred, 1, split="val", rgb_source=source)
+    source = visuals.VisualRGB(evaluated)
+    info = visuals.save_visual(tmp_path / "v.png", batch, pred, 1, split="val", rgb_source=source)
     seq, frame = evaluated.samples[1]
     want = with_rgb[1]
     rgb, confidence = source(seq, frame)
@@ -298,17 +301,17 @@ def test_save_visual_reads_the_rgb_and_confidence_of_training(tree: Path, tmp_pa
 
 
 def test_pictures_are_skipped_with_a_warning_without_matplotlib(monkeypatch, capsys):
-    train_ms2._can_draw.cache_clear()
-    real = train_ms2.importlib.util.find_spec
+    visuals.can_draw.cache_clear()
+    real = visuals.importlib.util.find_spec
 
     def find_spec(name: str):
         return None if name == "matplotlib" else real(name)
 
-    monkeypatch.setattr(train_ms2.importlib.util, "find_spec", find_spec)
+    monkeypatch.setattr(visuals.importlib.util, "find_spec", find_spec)
     try:
-        assert train_ms2._can_draw() is False and train_ms2._can_draw() is False
+        assert visuals.can_draw() is False and visuals.can_draw() is False
         assert capsys.readouterr().out.count("matplotlib is not installed") == 1  # said once
     finally:
-        train_ms2._can_draw.cache_clear()
+        visuals.can_draw.cache_clear()
     monkeypatch.undo()
-    assert train_ms2._can_draw() is True
+    assert visuals.can_draw() is True

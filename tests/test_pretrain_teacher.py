@@ -11,12 +11,16 @@ import io
 import json
 from pathlib import Path
 
-import pretrain_teacher
 import pytest
 import torch
-import train_ms2
-from mscrf import build_encoder, load_encoder_weights
-from synthetic_ms2 import SPLIT_CONDITIONS
+
+from rgbhs import cli
+from rgbhs import run as train_ms2
+from rgbhs.models.config import build_encoder
+from rgbhs.synthetic import prepare
+from rgbhs.synthetic import teacher as pretraining
+from rgbhs.synthetic.scene import SPLIT_CONDITIONS
+from thermo_distill.weights import load_encoder_weights
 
 TINY_KW = {"embed_dim": 32, "depth": 4, "num_heads": 2}
 TINY = dict(encoder_kwargs=TINY_KW, img_size=(32, 64), num_images=8, epochs=1, batch_size=4, eval_images=2)
@@ -33,7 +37,7 @@ def run(argv: list[str]) -> str:
 @pytest.fixture(scope="module")
 def tiny_teacher(tmp_path_factory: pytest.TempPathFactory, one_thread: None) -> dict:
     path = tmp_path_factory.mktemp("teacher") / "teacher.pt"
-    result = pretrain_teacher.pretrain_teacher(pretrain_teacher.TeacherConfig(**TINY), path, log=lambda *a: None)
+    result = pretraining.pretrain_teacher(pretraining.TeacherConfig(**TINY), path, log=lambda *a: None)
     return {"path": path, "result": result}
 
 
@@ -52,7 +56,7 @@ def test_teacher_file_is_the_whole_encoder_state_dict(tiny_teacher: dict) -> Non
 def test_teacher_sidecar_reports_quality_per_condition(tiny_teacher: dict) -> None:
     side = json.loads(tiny_teacher["path"].with_suffix(".json").read_text())
     assert side == json.loads(json.dumps(tiny_teacher["result"]))
-    assert side["config"] == pretrain_teacher.TeacherConfig(**TINY).to_dict()
+    assert side["config"] == pretraining.TeacherConfig(**TINY).to_dict()
     for condition in ("day", "night", "rain"):
         q = side["quality"][condition]
         assert 0 < q["abs_rel"] < 10 and q["rmse"] > 0 and 0 <= q["delta1"] <= 1
@@ -62,7 +66,7 @@ def test_teacher_is_seeded(tiny_teacher: dict, tmp_path: Path) -> None:
     again = tmp_path / "again.pt"
     torch.manual_seed(123)
     before = torch.get_rng_state()
-    pretrain_teacher.pretrain_teacher(pretrain_teacher.TeacherConfig(**TINY), again, log=lambda *a: None)
+    pretraining.pretrain_teacher(pretraining.TeacherConfig(**TINY), again, log=lambda *a: None)
     # The caller's RNG is untouched: a --synthetic run that pretrains first initializes its student (and the
     # no-teacher comparison) exactly as a run that finds the teacher cached.
     assert torch.equal(torch.get_rng_state(), before)
@@ -70,14 +74,14 @@ def test_teacher_is_seeded(tiny_teacher: dict, tmp_path: Path) -> None:
     b = torch.load(again, weights_only=True)
     assert all(torch.equal(a[k], b[k]) for k in a)
     other = tmp_path / "other.pt"
-    pretrain_teacher.pretrain_teacher(pretrain_teacher.TeacherConfig(**TINY, seed=7), other, log=lambda *a: None)
+    pretraining.pretrain_teacher(pretraining.TeacherConfig(**TINY, seed=7), other, log=lambda *a: None)
     c = torch.load(other, weights_only=True)
     assert not all(torch.equal(a[k], c[k]) for k in a)
 
 
 def test_corpus_mix_and_scenes_differ_from_the_thermal_splits() -> None:
-    config = pretrain_teacher.TeacherConfig(img_size=(32, 64))
-    rgb, depth, conditions = pretrain_teacher.render_corpus(config, 60, 1)
+    config = pretraining.TeacherConfig(img_size=(32, 64))
+    rgb, depth, conditions = pretraining.render_corpus(config, 60, 1)
     assert rgb.shape == (60, 3, 32, 64) and depth.shape == (60, 1, 32, 64)
     assert conditions.count("day") > conditions.count("night") and conditions.count("day") > conditions.count("rain")
     assert (depth > 0).any() and depth.max() <= 80
@@ -86,20 +90,20 @@ def test_corpus_mix_and_scenes_differ_from_the_thermal_splits() -> None:
 
 
 def test_config_key_and_errors() -> None:
-    base = pretrain_teacher.TeacherConfig()
-    assert base.key() == pretrain_teacher.TeacherConfig().key()
-    assert base.key() != pretrain_teacher.TeacherConfig(num_images=100).key()
-    assert pretrain_teacher.TeacherConfig.from_dict(base.to_dict()) == base
+    base = pretraining.TeacherConfig()
+    assert base.key() == pretraining.TeacherConfig().key()
+    assert base.key() != pretraining.TeacherConfig(num_images=100).key()
+    assert pretraining.TeacherConfig.from_dict(base.to_dict()) == base
     with pytest.raises(ValueError, match="multiples of 16"):
-        pretrain_teacher.TeacherConfig(img_size=(30, 64))
+        pretraining.TeacherConfig(img_size=(30, 64))
     with pytest.raises(ValueError, match="condition_mix"):
-        pretrain_teacher.TeacherConfig(condition_mix=(0.5, 0.5, 0.5))
+        pretraining.TeacherConfig(condition_mix=(0.5, 0.5, 0.5))
     with pytest.raises(ValueError, match="num_images must be >= 1"):
-        pretrain_teacher.TeacherConfig(num_images=0)
+        pretraining.TeacherConfig(num_images=0)
 
 
 def test_cached_teacher_reuses_and_rebuilds(tiny_teacher: dict, tmp_path: Path, monkeypatch) -> None:
-    config = pretrain_teacher.TeacherConfig(**TINY)
+    config = pretraining.TeacherConfig(**TINY)
     calls = []
 
     def fake(cfg, path, *, log):  # the real pretraining is tested above; here only whether it is called
@@ -110,12 +114,12 @@ def test_cached_teacher_reuses_and_rebuilds(tiny_teacher: dict, tmp_path: Path, 
         Path(path).with_suffix(".json").write_text(json.dumps(side))
         return side
 
-    monkeypatch.setattr(pretrain_teacher, "pretrain_teacher", fake)
-    path, _ = pretrain_teacher.cached_teacher(config, tmp_path, log=lambda *a: None)
+    monkeypatch.setattr(pretraining, "pretrain_teacher", fake)
+    path, _ = pretraining.cached_teacher(config, tmp_path, log=lambda *a: None)
     assert path == tmp_path / config.key() / "teacher.pt" and len(calls) == 1
-    pretrain_teacher.cached_teacher(config, tmp_path, log=lambda *a: None)
+    pretraining.cached_teacher(config, tmp_path, log=lambda *a: None)
     assert len(calls) == 1  # reused
-    pretrain_teacher.cached_teacher(config, tmp_path, rebuild=True, log=lambda *a: None)
+    pretraining.cached_teacher(config, tmp_path, rebuild=True, log=lambda *a: None)
     assert len(calls) == 2
 
 
@@ -128,10 +132,10 @@ def _tiny_synthetic(root: Path, out: Path, cache: Path, *extra: str) -> list[str
 def test_synthetic_uses_the_cached_teacher_and_prints_the_comparison(
     tiny_teacher: dict, tmp_path: Path, monkeypatch, one_thread: None
 ) -> None:
-    monkeypatch.setattr(train_ms2, "SYNTHETIC_FRAMES", TINY_FRAMES)
+    monkeypatch.setattr(prepare, "SYNTHETIC_FRAMES", TINY_FRAMES)
     root, cache = tmp_path / "data", tmp_path / "cache"
     argv = _tiny_synthetic(root, tmp_path / "run", cache)
-    config = train_ms2.synthetic_teacher_config(train_ms2.resolve_args(train_ms2.build_parser().parse_args(argv)))
+    config = prepare.synthetic_teacher_config(cli.resolve_args(cli.build_parser().parse_args(argv)))
     assert config.encoder_kwargs == TINY_KW and config.img_size == (32, 64) and config.num_images == 3200
     cached = cache / config.key() / "teacher.pt"
     cached.parent.mkdir(parents=True)
@@ -141,7 +145,7 @@ def test_synthetic_uses_the_cached_teacher_and_prints_the_comparison(
     def no_pretraining(*a, **k):
         raise AssertionError("--synthetic retrained a teacher that is in the cache")
 
-    monkeypatch.setattr(pretrain_teacher, "pretrain_teacher", no_pretraining)
+    monkeypatch.setattr(pretraining, "pretrain_teacher", no_pretraining)
     stdout = run(argv)
     assert f"reusing {cached}" in stdout
     assert "random weights" not in stdout  # both encoders start from the teacher
@@ -161,7 +165,7 @@ def test_synthetic_uses_the_cached_teacher_and_prints_the_comparison(
 
 
 def test_synthetic_rebuild_flag_and_random_teacher_warning(tiny_teacher: dict, tmp_path: Path, monkeypatch) -> None:
-    monkeypatch.setattr(train_ms2, "SYNTHETIC_FRAMES", TINY_FRAMES)
+    monkeypatch.setattr(prepare, "SYNTHETIC_FRAMES", TINY_FRAMES)
     calls = []
 
     def fake(cfg, path, *, log):
@@ -170,7 +174,7 @@ def test_synthetic_rebuild_flag_and_random_teacher_warning(tiny_teacher: dict, t
         Path(path).write_bytes(tiny_teacher["path"].read_bytes())
         return {**tiny_teacher["result"], "config": cfg.to_dict()}
 
-    monkeypatch.setattr(pretrain_teacher, "pretrain_teacher", fake)
+    monkeypatch.setattr(pretraining, "pretrain_teacher", fake)
     root, cache = tmp_path / "data", tmp_path / "cache"
     run(_tiny_synthetic(root, tmp_path / "a", cache, "--no-comparison", "--rebuild-teacher"))
     assert len(calls) == 1 and not (tmp_path / "a" / "no_teacher").exists()

@@ -4,16 +4,12 @@
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
-
-import pretrain_teacher  # noqa: E402
-import proxy_study  # noqa: E402
+import proxy_study
+from rgbhs.synthetic import teacher as pretraining
 
 TINY_FRAMES = {"train": 4, "val": 3, "test_day": 10, "test_night": 10, "test_rainy": 10}
 
@@ -44,8 +40,8 @@ def test_linear_cka_matches_the_hsic_reference() -> None:
 def tiny_study(tmp_path_factory: pytest.TempPathFactory, one_thread: None) -> dict:
     base = tmp_path_factory.mktemp("study")
     teacher = base / "teacher.pt"
-    config = pretrain_teacher.TeacherConfig(img_size=(32, 64), num_images=8, epochs=1, batch_size=4, eval_images=2)
-    pretrain_teacher.pretrain_teacher(config, teacher, log=lambda *a: None)
+    config = pretraining.TeacherConfig(img_size=(32, 64), num_images=8, epochs=1, batch_size=4, eval_images=2)
+    pretraining.pretrain_teacher(config, teacher, log=lambda *a: None)
     out = base / "out"
     argv = ["--out", str(out), "--steps", "2", "--seeds", "0", "--conditions", "B,F", "--fractions", "0.5",
             "--img-size", "32", "64", "--frames", json.dumps(TINY_FRAMES), "--teacher", str(teacher)]  # fmt: skip

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import re
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,10 +10,9 @@ import pytest
 import torch
 from PIL import Image
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples"))
-
-import ms2  # noqa: E402
-import synthetic_ms2 as syn  # noqa: E402
+from rgbhs.data import layout, ms2
+from rgbhs.synthetic import scene as world
+from rgbhs.synthetic import writer
 
 THERMAL_SIZE = (40, 100)
 RGB_SIZE = (40, 128)
@@ -22,17 +20,17 @@ SPLIT_COUNTS = {"train": 8, "val": 3, "test_day": 3, "test_night": 3, "test_rain
 
 
 @pytest.fixture(scope="module")
-def tree(tmp_path_factory: pytest.TempPathFactory) -> syn.SyntheticMS2:
+def tree(tmp_path_factory: pytest.TempPathFactory) -> writer.SyntheticMS2:
     """A default tree (noise, dropout) at a tiny size."""
     root = tmp_path_factory.mktemp("synthetic")
-    return syn.write_synthetic_ms2(root, seed=0, thermal_size=THERMAL_SIZE, rgb_size=RGB_SIZE, frames_per_seq=3)
+    return writer.write_synthetic_ms2(root, seed=0, thermal_size=THERMAL_SIZE, rgb_size=RGB_SIZE, frames_per_seq=3)
 
 
 @pytest.fixture(scope="module")
-def clean_tree(tmp_path_factory: pytest.TempPathFactory) -> syn.SyntheticMS2:
+def clean_tree(tmp_path_factory: pytest.TempPathFactory) -> writer.SyntheticMS2:
     """No sensor noise and no depth dropout, for the geometric checks."""
     root = tmp_path_factory.mktemp("synthetic_clean")
-    return syn.write_synthetic_ms2(
+    return writer.write_synthetic_ms2(
         root,
         seed=1,
         thermal_size=(48, 120),
@@ -69,7 +67,7 @@ def _frame_paths(root: Path, seq: str, frame: str) -> dict[str, Path]:
 # --------------------------------------------------------------------------------------------- layout
 
 
-def test_layout_split_files_and_sequence_names(tree: syn.SyntheticMS2) -> None:
+def test_layout_split_files_and_sequence_names(tree: writer.SyntheticMS2) -> None:
     root = tree.root
     names = []
     for split, count in SPLIT_COUNTS.items():
@@ -90,7 +88,7 @@ def test_layout_split_files_and_sequence_names(tree: syn.SyntheticMS2) -> None:
         assert {tree.conditions[s] for s in tree.splits[split]} == {"day", "night", "rain"}
 
 
-def test_every_frame_has_every_file_with_ms2_bit_depths(tree: syn.SyntheticMS2) -> None:
+def test_every_frame_has_every_file_with_ms2_bit_depths(tree: writer.SyntheticMS2) -> None:
     expected = {  # (width, height, bit depth, PNG colour type: 0 grey, 2 RGB)
         "thr_left": (THERMAL_SIZE[1], THERMAL_SIZE[0], 16, 0),
         "thr_right": (THERMAL_SIZE[1], THERMAL_SIZE[0], 16, 0),
@@ -110,7 +108,7 @@ def test_every_frame_has_every_file_with_ms2_bit_depths(tree: syn.SyntheticMS2) 
     assert thermal.dtype == np.uint16
 
 
-def test_calibration_dict_matches_ms2(tree: syn.SyntheticMS2) -> None:
+def test_calibration_dict_matches_ms2(tree: writer.SyntheticMS2) -> None:
     calib = np.load(tree.root / "sync_data" / tree.splits["val"][0] / "calib.npy", allow_pickle=True).item()
     assert isinstance(calib, dict)
     for key in (
@@ -140,7 +138,7 @@ def test_calibration_dict_matches_ms2(tree: syn.SyntheticMS2) -> None:
     assert np.linalg.norm(t) > 0  # the NIR keys carry a real relative pose
 
 
-def test_value_ranges_and_missing_depth(tree: syn.SyntheticMS2) -> None:
+def test_value_ranges_and_missing_depth(tree: writer.SyntheticMS2) -> None:
     thermal = np.concatenate(
         [_read(_frame_paths(tree.root, seq, "000000")["thr_left"]).ravel() for seq in tree.frames]
     ).astype(np.float64)
@@ -157,9 +155,9 @@ def test_value_ranges_and_missing_depth(tree: syn.SyntheticMS2) -> None:
 
 def test_written_files_are_deterministic_by_seed(tmp_path: Path) -> None:
     kwargs = dict(thermal_size=(16, 40), rgb_size=(16, 48), frames_per_seq=1)
-    a = syn.write_synthetic_ms2(tmp_path / "a", seed=7, **kwargs)
-    b = syn.write_synthetic_ms2(tmp_path / "b", seed=7, **kwargs)
-    c = syn.write_synthetic_ms2(tmp_path / "c", seed=8, **kwargs)
+    a = writer.write_synthetic_ms2(tmp_path / "a", seed=7, **kwargs)
+    b = writer.write_synthetic_ms2(tmp_path / "b", seed=7, **kwargs)
+    c = writer.write_synthetic_ms2(tmp_path / "c", seed=8, **kwargs)
     files_a = sorted(p.relative_to(a.root) for p in a.root.rglob("*") if p.is_file())
     assert files_a == sorted(p.relative_to(b.root) for p in b.root.rglob("*") if p.is_file())
     assert len(files_a) == 5 + 20 * (1 + 5)  # split files; per sequence calib + 5 PNGs
@@ -173,7 +171,7 @@ def test_written_files_are_deterministic_by_seed(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------------------------- geometry
 
 
-def _ground_depth(camera: syn.Camera, height: float) -> np.ndarray:
+def _ground_depth(camera: world.Camera, height: float) -> np.ndarray:
     """Pinhole ray depth to the plane y = height: z = height * fy / (v - cy) below the horizon, inf above."""
     H, W = camera.size
     v = np.arange(H, dtype=np.float64)[:, None].repeat(W, axis=1)
@@ -183,7 +181,7 @@ def _ground_depth(camera: syn.Camera, height: float) -> np.ndarray:
 
 
 def test_ground_depth_matches_the_pinhole_formula(tmp_path: Path) -> None:
-    info = syn.write_synthetic_ms2(
+    info = writer.write_synthetic_ms2(
         tmp_path,
         seed=2,
         thermal_size=(30, 75),
@@ -205,7 +203,7 @@ def test_ground_depth_matches_the_pinhole_formula(tmp_path: Path) -> None:
     assert len(heights) > 1  # the camera height is jittered
 
 
-def test_boxes_occlude_the_ground_at_their_front_face_depth(clean_tree: syn.SyntheticMS2) -> None:
+def test_boxes_occlude_the_ground_at_their_front_face_depth(clean_tree: writer.SyntheticMS2) -> None:
     camera = clean_tree.rig.thr_left
     fx, fy, cx, cy = camera.K[0, 0], camera.K[1, 1], camera.K[0, 2], camera.K[1, 2]
     checked = 0
@@ -247,9 +245,9 @@ def _warp_error(left: np.ndarray, right: np.ndarray, depth: np.ndarray, disparit
     return np.abs(right[v, x0] * (1 - w) + right[v, x1] * w - left[v, u])
 
 
-def test_right_view_matches_left_through_the_gt_disparity(clean_tree: syn.SyntheticMS2) -> None:
-    calib = ms2.read_calib(clean_tree.root / "sync_data" / clean_tree.splits["train"][0] / "calib.npy")
-    baseline, fx = ms2.calib_baseline_fx(calib)
+def test_right_view_matches_left_through_the_gt_disparity(clean_tree: writer.SyntheticMS2) -> None:
+    calib = layout.read_calib(clean_tree.root / "sync_data" / clean_tree.splits["train"][0] / "calib.npy")
+    baseline, fx = layout.calib_baseline_fx(calib)
     warped, unwarped = [], []
     for seq in clean_tree.frames:
         paths = _frame_paths(clean_tree.root, seq, "000000")
@@ -265,23 +263,23 @@ def test_right_view_matches_left_through_the_gt_disparity(clean_tree: syn.Synthe
     assert np.median(warped_error) < 0.2 * np.median(unwarped_error)
 
 
-def test_objects_stand_out_from_the_ground_in_thermal(clean_tree: syn.SyntheticMS2) -> None:
+def test_objects_stand_out_from_the_ground_in_thermal(clean_tree: writer.SyntheticMS2) -> None:
     camera = clean_tree.rig.thr_left
     contrasts = []
     for seq in clean_tree.frames:
         scene = clean_tree.scenes[(seq, "000000")]
-        hits = syn.cast_rays(scene, camera)
+        hits = world.cast_rays(scene, camera)
         thermal = _read(_frame_paths(clean_tree.root, seq, "000000")["thr_left"]).astype(np.float64)
         for k in range(scene.num_boxes):
             box = hits.surface == k + 1
             if box.sum() >= 4:
                 contrasts.append(abs(np.median(thermal[box]) - np.median(thermal[hits.surface == 0])))
     assert len(contrasts) >= 10 and np.median(contrasts) > 200  # counts
-    sky = syn.cast_rays(clean_tree.scenes[(clean_tree.splits["val"][0], "000000")], camera).surface == -1
+    sky = world.cast_rays(clean_tree.scenes[(clean_tree.splits["val"][0], "000000")], camera).surface == -1
     assert sky[0].all() and not sky[-1].any()
 
 
-def test_conditions_differ_night_is_dark_and_rain_is_blurred(tree: syn.SyntheticMS2) -> None:
+def test_conditions_differ_night_is_dark_and_rain_is_blurred(tree: writer.SyntheticMS2) -> None:
     def stats(split: str) -> tuple[float, float, float, float]:
         luminance, contrast, sharpness, saturation = [], [], [], []
         for seq in tree.splits[split]:
@@ -307,7 +305,7 @@ def test_conditions_differ_night_is_dark_and_rain_is_blurred(tree: syn.Synthetic
 # --------------------------------------------------------------------------------------------- reader, CLI
 
 
-def test_reader_reads_the_synthetic_tree(tree: syn.SyntheticMS2) -> None:
+def test_reader_reads_the_synthetic_tree(tree: writer.SyntheticMS2) -> None:
     lengths = {"train": 8 * 3, "val": 3 * 1, "test_day": 3, "test_night": 3, "test_rainy": 3}
     for split, length in lengths.items():
         dataset = ms2.MS2Dataset(tree.root, split, img_size=THERMAL_SIZE, stereo=True, augment=split == "train")
@@ -328,22 +326,22 @@ def test_reader_reads_the_synthetic_tree(tree: syn.SyntheticMS2) -> None:
 
 def test_command_line_writes_a_tree(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     args = [str(tmp_path), "--thermal-size", "16", "40", "--rgb-size", "16", "48", "--frames-per-seq", "1"]
-    assert syn.main(args) == 0
+    assert writer.main(args) == 0
     assert "wrote 20 frames in 20 sequences" in capsys.readouterr().out
     assert len(ms2.MS2Dataset(tmp_path, "val", img_size=(16, 40))) == 3
 
 
 def test_bad_arguments_are_rejected(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="thermal_size"):
-        syn.write_synthetic_ms2(tmp_path, thermal_size=(0, 10))
+        writer.write_synthetic_ms2(tmp_path, thermal_size=(0, 10))
     with pytest.raises(ValueError, match="unknown splits"):
-        syn.write_synthetic_ms2(tmp_path, frames_per_seq={"training": 2})
+        writer.write_synthetic_ms2(tmp_path, frames_per_seq={"training": 2})
     with pytest.raises(ValueError, match="depth_dropout"):
-        syn.write_synthetic_ms2(tmp_path, depth_dropout=1.0)
+        writer.write_synthetic_ms2(tmp_path, depth_dropout=1.0)
     with pytest.raises(ValueError, match="num_boxes"):
-        syn.write_synthetic_ms2(tmp_path, num_boxes=(2, 1))
+        writer.write_synthetic_ms2(tmp_path, num_boxes=(2, 1))
     assert not any(tmp_path.iterdir())  # arguments are checked before anything is written
     with pytest.raises(ValueError, match="num_boxes"):
-        syn.sample_scene(np.random.default_rng(0), "day", syn.make_rig().thr_left, num_boxes=(3, 1))
+        world.sample_scene(np.random.default_rng(0), "day", world.make_rig().thr_left, num_boxes=(3, 1))
     with pytest.raises(ValueError, match="condition"):
-        syn.sample_scene(np.random.default_rng(0), "fog", syn.make_rig().thr_left)
+        world.sample_scene(np.random.default_rng(0), "fog", world.make_rig().thr_left)

@@ -25,14 +25,18 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples"))
-
-import ms2  # noqa: E402
-import train_ms2  # noqa: E402
-from ms2 import MS2Dataset  # noqa: E402
-from mscrf import MSCRF, MSCRFConfig, MSCRFStereo, build_mscrf  # noqa: E402
-
-from thermo_distill.metrics import DEPTH_METRIC_KEYS, DISPARITY_METRIC_KEYS  # noqa: E402
+from rgbhs import build, cli, runtime
+from rgbhs import checkpoint as ckpts
+from rgbhs import config as run_config
+from rgbhs import log as runlog
+from rgbhs import run as train_ms2
+from rgbhs import train as training
+from rgbhs.data import loader, png
+from rgbhs.data.ms2 import MS2Dataset
+from rgbhs.models.config import MSCRFConfig
+from rgbhs.models.mscrf import MSCRF, MSCRFStereo, build_mscrf
+from rgbhs.synthetic import prepare
+from thermo_distill.metrics import DEPTH_METRIC_KEYS, DISPARITY_METRIC_KEYS
 
 TINY_FRAMES = {"train": 4, "val": 3, "test_day": 10, "test_night": 10, "test_rainy": 10}  # 32 / 3 / 3 x 3 images
 SPLITS = ("test_day", "test_night", "test_rainy")
@@ -91,7 +95,7 @@ def mono_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
     base = tmp_path_factory.mktemp("train_ms2")
     root, out = base / "data", base / "mono"
     with pytest.MonkeyPatch.context() as mp_:
-        mp_.setattr(train_ms2, "SYNTHETIC_FRAMES", TINY_FRAMES)
+        mp_.setattr(prepare, "SYNTHETIC_FRAMES", TINY_FRAMES)
         stdout = run(["--synthetic", *common(root, out, "--teacher-kwargs", TEACHER_KWARGS)])
         again = run(["--synthetic", *common(root, base / "mono_again", "--teacher-kwargs", TEACHER_KWARGS)])
     return {"root": root, "out": out, "base": base, "stdout": stdout, "again": again}
@@ -114,8 +118,12 @@ def test_synthetic_writes_once_and_says_what_it_picked(mono_run: dict) -> None:
 
 def test_mono_outputs_and_table(mono_run: dict) -> None:
     out = mono_run["out"]
-    for name in ("last.pt", "best.pt", "student.pt", "metrics.json", "log.jsonl"):
+    for name in ("last.pt", "best.pt", "student.pt", "metrics.json", "log.jsonl", "config.yaml"):
         assert (out / name).is_file(), name
+    # The resolved configuration beside the run reads back as the same run (with --synthetic's choices in it).
+    again = cli.resolve_args(cli.parse_command_line(["--config", str(out / "config.yaml")]))
+    assert again.synthetic is True and again.img_size == (32, 64) and again.output_dir == out
+    assert again.teacher_kwargs == json.loads(TEACHER_KWARGS)
     assert list((out / "vis").glob("val_e001_*.png")) and list((out / "vis").glob("test_night_*.png"))
     metrics = json.loads((out / "metrics.json").read_text())
     assert sorted(metrics) == sorted([*SPLITS, "avg"])
@@ -140,7 +148,7 @@ def test_mono_log_holds_every_loss_term(mono_run: dict) -> None:
     for r in train:  # total = SILog + alignment; alignment = 0.5 map + 1.0 cos + 0.1 KL (paper defaults)
         assert r["loss"] == pytest.approx(r["depth_loss"] + r["distill_loss"], rel=1e-5)
         assert r["distill_loss"] == pytest.approx(0.5 * r["map_loss"] + r["cos_loss"] + 0.1 * r["kl_loss"], rel=1e-5)
-        assert r["distill_loss"] > 0 and r["lr"] == pytest.approx(train_ms2.SYNTHETIC_CONFIG["lr"])  # --synthetic
+        assert r["distill_loss"] > 0 and r["lr"] == pytest.approx(run_config.SYNTHETIC_CONFIG["lr"])  # --synthetic
     assert any(r["type"] == "val" for r in records)
     assert {r["type"] for r in records} >= {"test_day", "test_night", "test_rainy", "test_avg"}
 
@@ -299,21 +307,21 @@ def test_ddp_two_processes_match_one(mono_run: dict, tmp_path: Path) -> None:
 
 
 def test_synthetic_configuration_and_overrides() -> None:
-    parser = train_ms2.build_parser()
-    args = train_ms2.resolve_args(parser.parse_args(["--synthetic"]))
+    parser = cli.build_parser()
+    args = cli.resolve_args(parser.parse_args(["--synthetic"]))
     assert (args.preset, args.img_size, args.mode, args.no_distill) == ("tiny", (64, 160), "mono", False)
-    assert args.lr == train_ms2.SYNTHETIC_CONFIG["lr"] and args.teacher_backbone == args.backbone
-    args = train_ms2.resolve_args(parser.parse_args(["--synthetic", "--batch-size", "3", "--lr", "2e-4"]))
+    assert args.lr == run_config.SYNTHETIC_CONFIG["lr"] and args.teacher_backbone == args.backbone
+    args = cli.resolve_args(parser.parse_args(["--synthetic", "--batch-size", "3", "--lr", "2e-4"]))
     assert (args.batch_size, args.lr, args.preset) == (3, 2e-4, "tiny")
-    args = train_ms2.resolve_args(parser.parse_args(["--synthetic", "--backbone", "vit_large_patch16_dinov3"]))
+    args = cli.resolve_args(parser.parse_args(["--synthetic", "--backbone", "vit_large_patch16_dinov3"]))
     assert (args.preset, args.encoder_kwargs) == ("vit_l", None)  # an explicit backbone replaces the tiny one
-    args = train_ms2.resolve_args(parser.parse_args(["--synthetic", "--mode", "stereo"]))
+    args = cli.resolve_args(parser.parse_args(["--synthetic", "--mode", "stereo"]))
     assert (args.max_disp, args.matching_features) == (32, None)  # None: the config's default ("stem")
-    config = train_ms2.model_config(
-        train_ms2.resolve_args(parser.parse_args(["--synthetic", "--mode", "stereo", "--matching-features", "encoder"]))
+    config = build.model_config(
+        cli.resolve_args(parser.parse_args(["--synthetic", "--mode", "stereo", "--matching-features", "encoder"]))
     )
     assert (config.stereo, config.max_disp, config.matching_features) == (True, 32, "encoder")
-    real = train_ms2.resolve_args(parser.parse_args(["--data-root", ".", "--mode", "stereo"]))
+    real = cli.resolve_args(parser.parse_args(["--data-root", ".", "--mode", "stereo"]))
     assert (real.img_size, real.epochs, real.batch_size, real.lr, real.max_steps) == ((256, 640), 40, 4, 1e-4, 5000)
     assert real.backbone == real.teacher_backbone == "vit_base_patch16_dinov3" and real.preset == "vit_b"
 
@@ -383,9 +391,9 @@ def test_preprocess_device_with_a_worker_gives_the_same_run(mono_run: dict, tmp_
     argv = common(mono_run["root"], tmp_path / "device", "--teacher-kwargs", TEACHER_KWARGS, "--preprocess", "device")
     argv[argv.index("--workers") + 1] = "1"
     with pytest.MonkeyPatch.context() as mp_:
-        mp_.setattr(train_ms2, "SYNTHETIC_FRAMES", TINY_FRAMES)
+        mp_.setattr(prepare, "SYNTHETIC_FRAMES", TINY_FRAMES)
         stdout = run(["--synthetic", *argv])
-    decoder = ms2.resolve_png_decoder()  # the start line names the PNG decoder in use
+    decoder = png.resolve_png_decoder()  # the start line names the PNG decoder in use
     assert f"1 loader worker(s) a process (preprocessing on the device, PNGs decoded by {decoder})" in stdout
     worker_side = f"0 loader worker(s) a process (preprocessing on the workers, PNGs decoded by {decoder})"
     assert worker_side in mono_run["stdout"]
@@ -398,16 +406,16 @@ def test_preprocess_device_with_a_worker_gives_the_same_run(mono_run: dict, tmp_
 
 def test_default_workers_follow_the_affinity_and_the_processes_per_node(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
-    for cpus, expected in ((1, 0), (2, 1), (9, 8), (64, train_ms2.WORKERS_CAP)):
+    for cpus, expected in ((1, 0), (2, 1), (9, 8), (64, loader.WORKERS_CAP)):
         monkeypatch.setattr(os, "sched_getaffinity", lambda _pid, n=cpus: set(range(n)))
-        assert train_ms2.default_workers() == expected
+        assert loader.default_workers() == expected
     monkeypatch.setattr(os, "sched_getaffinity", lambda _pid: set(range(32)))
     monkeypatch.setenv("LOCAL_WORLD_SIZE", "4")
-    assert train_ms2.default_workers() == 7
-    args = train_ms2.resolve_args(train_ms2.build_parser().parse_args(["--synthetic"]))
+    assert loader.default_workers() == 7
+    args = cli.resolve_args(cli.build_parser().parse_args(["--synthetic"]))
     assert args.preprocess == "worker"
     with pytest.raises(SystemExit):
-        train_ms2.build_parser().parse_args(["--preprocess", "gpu"])
+        cli.build_parser().parse_args(["--preprocess", "gpu"])
 
 
 # --------------------------------------------------------------------------------------------------- issue 11
@@ -435,7 +443,7 @@ class _Killed(BaseException):
 
 def _killed_run(root: Path, out: Path, monkeypatch: pytest.MonkeyPatch, name: str, epoch: int) -> None:
     """Train 2 epochs, 'killed' when the script is about to replace ``name`` with the state of ``epoch``."""
-    save = train_ms2._atomic_save
+    save = ckpts.atomic_save
 
     def killing_save(obj, path):
         if path.name == name and isinstance(obj, dict) and obj.get("epoch") == epoch:
@@ -443,7 +451,7 @@ def _killed_run(root: Path, out: Path, monkeypatch: pytest.MonkeyPatch, name: st
         save(obj, path)
 
     with monkeypatch.context() as patch:
-        patch.setattr(train_ms2, "_atomic_save", killing_save)
+        patch.setattr(training, "atomic_save", killing_save)  # the training loop's saves
         with pytest.raises(_Killed), contextlib.redirect_stdout(io.StringIO()):
             train_ms2.main(common(root, out, "--teacher-kwargs", TEACHER_KWARGS, "--epochs", "2"))
 
@@ -522,7 +530,7 @@ def test_outputs_are_strict_json(mono_run: dict) -> None:
     for line in (mono_run["out"] / "log.jsonl").read_text().splitlines():
         _strict_json(line)
     buffer = io.StringIO()
-    logger = train_ms2.Logger.__new__(train_ms2.Logger)
+    logger = runlog.Logger.__new__(runlog.Logger)
     logger.active, logger.file, logger.writer = True, buffer, None
     logger.log("train", 1, {"loss": math.nan})
     assert _strict_json(buffer.getvalue())["loss"] is None
@@ -534,7 +542,7 @@ def test_non_finite_weights_end_the_run(mono_run: dict, tmp_path: Path) -> None:
     with torch.no_grad():
         net.weight[0, 0] = math.nan
     with pytest.raises(FloatingPointError, match=r"1 of 2 weight tensors are non-finite after step 7 \(epoch 3\)"):
-        train_ms2._check_finite_weights(net, 7, 2)
+        training._check_finite_weights(net, 7, 2)
     with pytest.raises(FloatingPointError, match="step"):  # an lr that blows the weights up: stops, naming the step
         train_ms2.main(common(mono_run["root"], tmp_path / "nan", "--no-distill", "--lr", "1e30"))
     assert not (tmp_path / "nan" / "student.pt").exists()
@@ -548,9 +556,9 @@ def test_full_disk_says_so_and_leaves_no_tmp(tmp_path: Path, monkeypatch) -> Non
         file.write(b"partial")
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(train_ms2.torch, "save", full)
+    monkeypatch.setattr(ckpts.torch, "save", full)
     with pytest.raises(OSError, match=f"no space left on device while writing {target}"):
-        train_ms2._atomic_save({"x": 1}, target)
+        ckpts.atomic_save({"x": 1}, target)
     assert target.read_bytes() == b"previous" and not list(tmp_path.glob("*.tmp"))
 
 
@@ -593,8 +601,8 @@ def test_more_clear_errors(mono_run: dict, tmp_path: Path) -> None:
     shutil.copytree(mono_run["root"], blank)
     val_sequences = (blank / "val_list.txt").read_text().split()
     for sequence in val_sequences:
-        for png in (blank / "proj_depth" / sequence).rglob("*.png"):
-            cv2.imwrite(str(png), np.zeros(cv2.imread(str(png), cv2.IMREAD_UNCHANGED).shape, np.uint16))
+        for path in (blank / "proj_depth" / sequence).rglob("*.png"):
+            cv2.imwrite(str(path), np.zeros(cv2.imread(str(path), cv2.IMREAD_UNCHANGED).shape, np.uint16))
     with pytest.raises(ValueError, match="the val split .* has no valid ground-truth pixel"):
         train_ms2.main(common(blank, tmp_path / "o2"))
 
@@ -604,22 +612,22 @@ def test_synthetic_tree_is_cached_by_its_spec_and_writer(tmp_path: Path, capsys:
     partial folder or a folder without the marker is not taken for a tree; another spec is another key."""
     frames = {"train": 1, "val": 1, "test_day": 1, "test_night": 1, "test_rainy": 1}
     args = argparse.Namespace(seed=0, img_size=(16, 40), data_root=None, data_cache=tmp_path / "cache")
-    rt = train_ms2.Runtime()
-    root = train_ms2.prepare_synthetic(args, rt, frames=frames)
-    assert root.parent == tmp_path / "cache" and (root / train_ms2.SYNTHETIC_MARKER).is_file()
+    rt = runtime.Runtime()
+    root = prepare.prepare_synthetic(args, rt, frames=frames)
+    assert root.parent == tmp_path / "cache" and (root / prepare.SYNTHETIC_MARKER).is_file()
     assert "wrote" in capsys.readouterr().out
     assert [p.name for p in (tmp_path / "cache").iterdir()] == [root.name]  # no partial folder left
     first = {p: p.stat().st_mtime_ns for p in root.rglob("*.png")}
-    assert train_ms2.prepare_synthetic(args, rt, frames=frames) == root
+    assert prepare.prepare_synthetic(args, rt, frames=frames) == root
     assert "reusing" in capsys.readouterr().out
     assert {p: p.stat().st_mtime_ns for p in root.rglob("*.png")} == first  # not rewritten
     items = MS2Dataset(root, "train", img_size=(16, 40))
     assert len(items) == 8 and items[0]["thermal"].shape == (3, 16, 40)
 
-    (root / train_ms2.SYNTHETIC_MARKER).unlink()  # as if a run died while writing it in place
-    assert train_ms2.prepare_synthetic(args, rt, frames=frames) == root
-    assert "wrote" in capsys.readouterr().out and (root / train_ms2.SYNTHETIC_MARKER).is_file()
+    (root / prepare.SYNTHETIC_MARKER).unlink()  # as if a run died while writing it in place
+    assert prepare.prepare_synthetic(args, rt, frames=frames) == root
+    assert "wrote" in capsys.readouterr().out and (root / prepare.SYNTHETIC_MARKER).is_file()
 
     args.seed = 1
-    other = train_ms2.prepare_synthetic(args, rt, frames=frames)
+    other = prepare.prepare_synthetic(args, rt, frames=frames)
     assert other != root and other.parent == root.parent

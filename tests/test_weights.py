@@ -17,10 +17,12 @@ timm = pytest.importorskip("timm")
 transformers = pytest.importorskip("transformers")
 pytest.importorskip("safetensors")
 
-from encoder_weights import WeightsError, load_encoder_weights  # noqa: E402  (examples/ is on sys.path)
 from safetensors.torch import load_file, save_file  # noqa: E402
 
+from rgbhs import build, cli  # noqa: E402
+from rgbhs.models.mscrf import build_mscrf  # noqa: E402
 from thermo_distill import FeatureTap  # noqa: E402
+from thermo_distill.weights import WeightsError, load_encoder_weights  # noqa: E402
 
 TOL = 2e-5  # float32 rounding of two implementations (different op order); measured maxima are printed
 
@@ -337,19 +339,17 @@ def test_dinov2_other_grid_difference(hf_dirs, capsys):
 # the CLI (train_ms2.py --weights / --teacher-weights / --allow-partial-weights)
 # ======================================================================================================================
 def test_cli_prints_one_line_per_file_and_refuses_partial(tmp_path, capsys, one_thread):
-    import train_ms2
-    from mscrf import build_mscrf
 
     source = build_mscrf("tiny", img_size=(32, 64))
     torch.save({"model": source.state_dict()}, tmp_path / "student.pt")  # a whole-model file: its encoder.* part
 
     def parse(argv):
-        return train_ms2.resolve_args(train_ms2.build_parser().parse_args(argv))
+        return cli.resolve_args(cli.build_parser().parse_args(argv))
 
     args = parse(
         ["--synthetic", "--preset", "tiny", "--img-size", "32", "64", "--weights", str(tmp_path / "student.pt")]
     )
-    model = train_ms2.build_student(args)
+    model = build.build_student(args)
     line = capsys.readouterr().out
     assert line.startswith("--weights: encoder weights ") and "timm, prefix 'encoder.'" in line
     for a, b in zip(model.encoder.state_dict().values(), source.encoder.state_dict().values(), strict=True):
@@ -361,9 +361,9 @@ def test_cli_prints_one_line_per_file_and_refuses_partial(tmp_path, capsys, one_
         ["--synthetic", "--preset", "tiny", "--img-size", "32", "64", "--teacher-weights", str(tmp_path / "partial.pt")]
     )
     with pytest.raises(ValueError, match=r"^--teacher-weights: .*partial\.pt.*--allow-partial-weights"):
-        train_ms2.build_teacher(args, model.config)
+        build.build_teacher(args, model.config)
     args.allow_partial_weights = True
-    train_ms2.build_teacher(args, model.config)
+    build.build_teacher(args, model.config)
     out = capsys.readouterr().out
     assert "PARTIAL" in out and "WARNING: --teacher-weights loaded only" in out and "--allow-partial-weights" in out
 
@@ -372,18 +372,17 @@ def test_cli_prints_one_line_per_file_and_refuses_partial(tmp_path, capsys, one_
         ["--synthetic", "--preset", "tiny", "--img-size", "32", "64", "--weights", str(tmp_path / "weights.txt")]
     )
     with pytest.raises(ValueError, match=r"^--weights: .*weights\.txt is not a weights file: it is text"):
-        train_ms2.build_student(args)
+        build.build_student(args)
 
 
 def test_cli_accepts_a_directory(tmp_path, one_thread):
-    import train_ms2
 
     folder = tmp_path / "hub"
     folder.mkdir()
     with pytest.raises(FileNotFoundError, match=r"--weights: .*hub is a directory without a weights file"):
-        train_ms2.build_student(
-            train_ms2.resolve_args(
-                train_ms2.build_parser().parse_args(["--synthetic", "--preset", "tiny", "--weights", str(folder)])
+        build.build_student(
+            cli.resolve_args(
+                cli.build_parser().parse_args(["--synthetic", "--preset", "tiny", "--weights", str(folder)])
             )
         )
 

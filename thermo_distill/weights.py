@@ -1,5 +1,9 @@
 """Strict loading of DINOv2/DINOv3 encoder weights from every file a user may have, into a timm encoder.
 
+Not imported by ``import thermo_distill`` (it is the one part of the package that reads files): use
+``from thermo_distill.weights import load_encoder_weights``. It needs torch only; ``safetensors`` (which timm and
+transformers install) is imported when a ``.safetensors`` file is read.
+
 :func:`load_encoder_weights` reads a file (or a directory holding one) and converts it to the layout of the given
 timm encoder. Formats (detected from the keys, after the prefixes below are stripped):
 
@@ -18,14 +22,16 @@ Files: ``.safetensors`` (sharded ones through ``model.safetensors.index.json``),
 ``pytorch_model.bin``, then a single ``*.pth``/``*.pt``/``*.ckpt`` inside; the file found is named in the report).
 Containers: the state_dict may sit under ``state_dict`` (Lightning), ``model``, ``module``, ``model_ema``, ``teacher``
 / ``student`` keys, and its encoder under a key prefix (``model.encoder.``, ``encoder.``, ``pretrained.``,
-``module.``, ``backbone.``...): detected, or given with ``prefix=``.
+``module.``, ``backbone.``...): detected, or given with ``prefix=``. Keys of a ``torch.compile``-d model
+(``_orig_mod.`` anywhere in the path, e.g. ``module._orig_mod.encoder.``) are read as the uncompiled model's.
 
 Strict by default (why: a partial load trains a random encoder and still prints results): every tensor of the
 encoder's ``state_dict`` must come from the file, and a tensor of the file that the conversion does not use must be
 exactly zero (a k bias that Meta's ``bias_mask`` zeroes, q/v biases of an encoder built without them), be a
 recomputed buffer equal to the encoder's own (``rope_embed.periods``), or be pretraining-only (``mask_token``, used
 only with masked inputs); anything else is an error naming the tensor. ``strict=False`` loads what matches and
-reports the rest (the CLI's ``--allow-partial-weights``).
+reports the rest (the CLI's ``--allow-partial-weights``). NaN or Inf in any tensor that would be loaded is always
+an error naming the tensor (a diverged run's file gives non-finite features everywhere).
 """
 
 from __future__ import annotations
@@ -42,7 +48,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-__all__ = ["EncoderLoadReport", "WeightsError", "load_encoder_weights", "read_checkpoint"]
+__all__ = ["EncoderLoadReport", "WeightsError", "load_encoder_weights", "read_checkpoint", "safe_torch_load"]
 
 logger = logging.getLogger(__name__)
 
@@ -68,6 +74,7 @@ class EncoderLoadReport:
         format: ``timm``, ``meta-dinov3``, ``meta-dinov2``, ``hf-dinov3`` or ``hf-dinov2``.
         prefix: the key prefix stripped ('' for none); ``name``: the checkpoint's own name where it has one.
         skipped: file tensors not loaded on purpose (zero, pretraining-only, recomputed), with the reason.
+        compiled: the keys held ``_orig_mod.`` components (a ``torch.compile``-d model's state_dict), removed.
     """
 
     path: str
@@ -79,6 +86,7 @@ class EncoderLoadReport:
     prefix: str = ""
     name: str | None = None
     skipped: dict[str, str] = field(default_factory=dict)
+    compiled: bool = False
 
     @property
     def partial(self) -> bool:
@@ -88,6 +96,8 @@ class EncoderLoadReport:
         text = f"encoder weights {self.path}: {self.format}"
         if self.name:
             text += f" ({self.name})"
+        if self.compiled:
+            text += ", torch.compile keys (_orig_mod.)"
         if self.prefix:
             text += f", prefix {self.prefix!r}"
         text += f", {self.loaded}/{self.expected} tensors loaded"
@@ -148,26 +158,59 @@ def _load_safetensors(path: Path) -> dict[str, Tensor]:
         raise WeightsError(f"{path} is not a readable safetensors file ({type(err).__name__}: {err})") from None
 
 
-def _load_pickle(path: Path) -> Any:
+def _is_refusal(error: Exception) -> bool:
+    """Whether ``torch.load(weights_only=True)`` refused a readable file for holding Python objects (an
+    "Unsupported global"), as opposed to failing on a damaged one ("Unsupported operand", "invalid load key")."""
+    return "GLOBAL" in str(error) or "Unsupported global" in str(error)
+
+
+def safe_torch_load(path: str | Path, what: str = "weights file") -> Any:
+    """``torch.load(path, map_location="cpu", weights_only=True)`` with errors that say what is wrong: a text file,
+    a damaged file (truncated, edited, another format), or a readable file that holds Python objects besides
+    tensors (the one case where ``weights_only=False`` is a way out, for a trusted file).
+
+    Raises:
+        WeightsError: the file cannot be read safely; the message names the file and the reason.
+
+    Example:
+        >>> import tempfile, os
+        >>> path = os.path.join(tempfile.mkdtemp(), "broken.pt")
+        >>> with open(path, "wb") as f:
+        ...     _ = f.write(bytes([0x80, 0x02]) + b" not a checkpoint")
+        >>> safe_torch_load(path)
+        Traceback (most recent call last):
+        ...
+        thermo_distill.weights.WeightsError: ...broken.pt is damaged or not a weights file ...
+    """
+    path = Path(path)
     if _looks_like_text(path):
         start = path.read_bytes()[:40].decode("utf-8", "replace")
         raise WeightsError(
-            f"{path} is not a weights file: it is text (starts {start!r}); pass the .safetensors/.pth/.pt/.bin/.ckpt "
+            f"{path} is not a {what}: it is text (starts {start!r}); pass the .safetensors/.pth/.pt/.bin/.ckpt "
             "file (or the folder holding it)"
         )
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:
         lines = str(err).strip().splitlines() or [""]
-        detail = next((line for line in lines if "GLOBAL" in line or "Unsupported" in line), lines[0])
+        if not _is_refusal(err):
+            detail = next((line.strip() for line in lines if "Unsupported" in line or "load key" in line), lines[-1])
+            raise WeightsError(
+                f"{path} is damaged or not a {what} (its pickle data cannot be read: {detail.strip()}); the file "
+                "was cut short, edited or is another format: copy or save it again"
+            ) from None
+        detail = next((line for line in lines if "GLOBAL" in line or "Unsupported global" in line), lines[0])
         raise WeightsError(
-            f"{path} cannot be read safely (torch.load weights_only=True refused it: {detail}). It holds Python "
-            "objects besides tensors (e.g. a Lightning checkpoint with an argparse Namespace in its hyper-parameters). "
-            'If you trust the file, extract its tensors once and pass that file instead: python -c "import torch; '
-            f"c = torch.load('{path}', weights_only=False); torch.save(c.get('state_dict', c), 'weights.pt')\""
+            f"{path} cannot be read safely (torch.load weights_only=True refused it: {detail.strip()}). It holds "
+            "Python objects besides tensors (e.g. a Lightning checkpoint with an argparse Namespace in its "
+            "hyper-parameters). If you trust the file, extract its tensors once and pass that file instead: "
+            f"python -c \"import torch; c = torch.load('{path}', weights_only=False); "
+            "torch.save(c.get('state_dict', c), 'weights.pt')\""
         ) from None
-    except Exception as err:  # noqa: BLE001 - torch raises RuntimeError/EOFError/IndexError... on a damaged file
-        raise WeightsError(f"{path} is not a readable torch checkpoint ({type(err).__name__}: {err})") from None
+    except Exception as err:  # noqa: BLE001 - torch raises RuntimeError/EOFError/UnicodeDecodeError... on damage
+        raise WeightsError(
+            f"{path} is damaged or not a {what} ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})"
+        ) from None
 
 
 def _load_index(path: Path) -> dict[str, Tensor]:
@@ -178,7 +221,7 @@ def _load_index(path: Path) -> dict[str, Tensor]:
     state: dict[str, Tensor] = {}
     for shard in shards:
         file = path.parent / shard
-        state.update(_load_safetensors(file) if shard.endswith(".safetensors") else _load_pickle(file))
+        state.update(_load_safetensors(file) if shard.endswith(".safetensors") else safe_torch_load(file))
     return state
 
 
@@ -223,7 +266,7 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, Tensor], Path, str | No
     elif path.suffix == ".safetensors":
         raw = _load_safetensors(path)
     else:
-        raw = _load_pickle(path)
+        raw = safe_torch_load(path)
     name = _checkpoint_name(path, raw)
     state = raw
     for _ in range(3):  # containers nest (a Lightning ckpt of a model holding {"model": ...})
@@ -481,6 +524,30 @@ def _resize_pos_embed(value: Tensor, target: Tensor, encoder: nn.Module, antiali
     return torch.cat([head, table.to(value.dtype)], dim=1).to(target.dtype)
 
 
+# torch.compile wraps a module as ``_orig_mod``: its state_dict keys hold that path component (``_orig_mod.blocks.0``,
+# ``module._orig_mod.``, ``encoder._orig_mod.``), which no uncompiled module has.
+_COMPILE_COMPONENT = re.compile(r"(?:(?<=\.)|^)_orig_mod\.")
+
+
+def _without_compile_wrappers(state: Mapping[str, Tensor]) -> tuple[dict[str, Tensor], bool]:
+    """The state with every ``_orig_mod.`` key component removed, and whether there was one."""
+    out = {_COMPILE_COMPONENT.sub("", k): v for k, v in state.items()}
+    return out, any(k != n for k, n in zip(state, out, strict=True))
+
+
+def _check_finite(tensors: Mapping[str, Tensor], file: Path) -> None:
+    """Refuse NaN/Inf in what would be loaded: a diverged or damaged file gives non-finite features everywhere."""
+    bad = {k: int((~torch.isfinite(v)).sum()) for k, v in tensors.items() if v.is_floating_point()}
+    bad = {k: n for k, n in bad.items() if n}
+    if bad:
+        first = next(iter(bad))
+        raise WeightsError(
+            f"{file}: {len(bad)} of {len(tensors)} tensors hold NaN or Inf values, e.g. {first} "
+            f"({bad[first]} of {tensors[first].numel()} values) {list(bad)[1:5]}; the file was saved from a "
+            "diverged run or is damaged: load another checkpoint"
+        )
+
+
 def _strip(state: Mapping[str, Tensor], prefix: str) -> dict[str, Tensor]:
     return {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
 
@@ -537,6 +604,9 @@ def load_encoder_weights(
         ('timm', 'model.encoder.', True)
     """
     state, file, name = read_checkpoint(path)
+    state, compiled = _without_compile_wrappers(state)
+    if prefix is not None:
+        prefix = _COMPILE_COMPONENT.sub("", prefix)
     own = encoder.state_dict()
     sub, used_prefix, kind = _choose_prefix(state, own, prefix, file)
     builder = _Builder(sub, own, bool(getattr(encoder, "no_embed_class", False)))
@@ -590,6 +660,7 @@ def load_encoder_weights(
         prefix=used_prefix,
         name=name,
         skipped=skipped,
+        compiled=compiled,
     )
     if strict and report.partial:
         raise WeightsError(
@@ -601,6 +672,7 @@ def load_encoder_weights(
         )
     if not loadable:
         raise WeightsError(f"{file}: no tensor of the file fits the encoder {type(encoder).__name__}")
+    _check_finite(loadable, file)
     encoder.load_state_dict(loadable, strict=False)
     if verbose:
         print(report, flush=True)

@@ -31,10 +31,12 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["MAX_DEPTH", "MIN_DEPTH", "abs_rel_map", "depth_range", "evaluation_figure", "prediction_figure"]
-
 MIN_DEPTH, MAX_DEPTH = 1e-3, 80.0  # the MS^2 protocol's valid ground truth
+
+
 ERROR_MAX = 0.5  # top of the AbsRel colour scale: fixed, so that the maps of different images compare
+
+
 _DEPTH_CMAP, _ERROR_CMAP, _MISSING = "magma_r", "inferno", "#5a5a5a"
 
 

@@ -1,0 +1,179 @@
+"""The networks of a run: the thermal student (MSCRF), the frozen RGB teacher, the hierarchical supervision,
+and the module DDP trains (:class:`TrainNet`: student, supervision and the losses of one step)."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from rgbhs.models.config import MSCRFConfig, build_encoder
+from rgbhs.models.losses import mono_stereo_loss, silog_loss
+from rgbhs.models.mscrf import build_mscrf
+from rgbhs.models.stereo import depth_to_disparity
+from thermo_distill.supervision import HierarchicalSupervision
+from thermo_distill.weights import EncoderLoadReport, load_encoder_weights
+
+
+def model_config(args: argparse.Namespace) -> MSCRFConfig:
+    overrides: dict[str, Any] = {"encoder": args.backbone, "img_size": tuple(args.img_size)}
+    if args.encoder_kwargs is not None:
+        overrides["encoder_kwargs"] = dict(args.encoder_kwargs)
+        if args.preset == "tiny":
+            overrides["layers"] = None  # another depth: the decoder reads the default four blocks
+    if args.mode == "stereo":
+        overrides.update(stereo=True, max_disp=int(args.max_disp))
+        if args.matching_features is not None:
+            overrides["matching_features"] = args.matching_features
+    return MSCRFConfig.preset(args.preset, **overrides)
+
+
+def _load_weights(encoder: nn.Module, path: Path, flag: str, args: argparse.Namespace) -> EncoderLoadReport:
+    """The strict loader with the flag's name in its errors; one printed line per file (rank 0), and a warning
+    with the counts when --allow-partial-weights let a partial load through."""
+    allow = bool(getattr(args, "allow_partial_weights", False))
+    try:
+        report = load_encoder_weights(encoder, path, strict=not allow)
+    except (ValueError, FileNotFoundError) as error:
+        raise type(error)(f"{flag}: {error}") from None
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"{flag}: {report}", flush=True)
+        if report.partial:
+            print(
+                f"WARNING: {flag} loaded only {report.loaded}/{report.expected} encoder tensors "
+                f"({len(report.missing_keys)} missing, {len(report.unexpected_keys)} non-zero file tensors dropped): "
+                "--allow-partial-weights; the rest starts from random weights",
+                flush=True,
+            )
+    return report
+
+
+def build_student(args: argparse.Namespace) -> nn.Module:
+    model = build_mscrf(model_config(args), pretrained=bool(args.pretrained and args.weights is None))
+    if args.weights is not None:
+        model.encoder_load_report = _load_weights(model.encoder, args.weights, "--weights", args)
+    return model
+
+
+def build_teacher(args: argparse.Namespace, student_config: MSCRFConfig) -> nn.Module:
+    """The frozen RGB encoder: same family and input size; the student's encoder kwargs when it is the same model."""
+    if args.teacher_kwargs is not None:
+        kwargs = dict(args.teacher_kwargs)
+    elif args.teacher_backbone == student_config.encoder:
+        kwargs = dict(student_config.encoder_kwargs)
+    else:
+        kwargs = {}
+    teacher = build_encoder(
+        args.teacher_backbone,
+        img_size=tuple(args.img_size),
+        pretrained=bool(args.pretrained and args.teacher_weights is None),
+        **kwargs,
+    )
+    if args.teacher_weights is not None:
+        _load_weights(teacher, args.teacher_weights, "--teacher-weights", args)
+    return teacher
+
+
+def build_supervision(args: argparse.Namespace, teacher: nn.Module, student: nn.Module) -> HierarchicalSupervision:
+    try:
+        return HierarchicalSupervision(
+            teacher,
+            student.encoder,
+            layers=args.align_layers,
+            lambda_map=0.0 if args.no_map else args.lambda_map,
+            lambda_cos=0.0 if args.no_latent else args.lambda_cos,
+            lambda_kl=0.0 if args.no_latent else args.lambda_kl,
+            temperature=args.temperature,
+            verification=None if args.verification == "none" else args.verification,
+        )
+    except ValueError as error:
+        raise ValueError(f"cannot build the hierarchical supervision (--align-layers, lambdas...): {error}") from error
+
+
+class TrainNet(nn.Module):
+    """Student and (optionally) the supervision in one module, so that DDP sees the projectors' use in forward.
+
+    The teacher is held by the supervision outside the module registry: it is never part of DDP, of
+    ``state_dict()`` or of the optimizer.
+    """
+
+    def __init__(self, model: nn.Module, hs: HierarchicalSupervision | None, stereo: bool) -> None:
+        super().__init__()
+        self.model = model
+        self.hs = hs
+        self.stereo = stereo
+
+    def forward(self, batch: Mapping[str, Any]) -> dict[str, Tensor]:
+        depth = batch["depth"]
+        if self.stereo:
+            out = self.model(batch["thermal"], batch["thermal_right"], batch["baseline"], batch["fx"], with_mono=True)
+            gt_disp = depth_to_disparity(depth, batch["baseline"], batch["fx"])
+            parts = mono_stereo_loss(out, gt_disp, max_disp=float(self.model.config.max_disp))
+            losses = {"depth_loss": parts["loss"], "stereo_loss": parts["stereo"], "mono_loss": parts["mono"]}
+        else:
+            losses = {"depth_loss": silog_loss(self.model(batch["thermal"]), depth)}
+        total = losses["depth_loss"]
+        if self.hs is not None:
+            if self.stereo:  # one encoder call on cat([left, right]) was captured: both views are aligned
+                rgb = torch.cat([batch["rgb"], batch["rgb_right"]])
+                confidence = torch.cat([batch["confidence"], batch["confidence_right"]])
+            else:
+                rgb, confidence = batch["rgb"], batch["confidence"]
+            sup = self.hs(rgb, confidence=confidence)
+            losses.update(distill_loss=sup.loss, map_loss=sup.map_loss, cos_loss=sup.cos_loss, kl_loss=sup.kl_loss)
+            total = total + sup.loss
+        losses["loss"] = total
+        return losses
+
+
+def unwrap(model: nn.Module) -> nn.Module:
+    return model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
+
+
+def autocast(args: argparse.Namespace, device: torch.device) -> contextlib.AbstractContextManager:
+    if not args.amp:
+        return contextlib.nullcontext()
+    dtype = torch.float16 if device.type == "cuda" else torch.bfloat16
+    return torch.autocast(device_type=device.type, dtype=dtype)
+
+
+def check_backbones(args: argparse.Namespace) -> None:
+    """--backbone / --teacher-backbone must be timm ViTs that accept --encoder-kwargs / --teacher-kwargs: built on
+    the meta device (no memory, no weights, no download) so that a wrong name or keyword fails at start."""
+    try:
+        config = model_config(args)
+    except (ValueError, TypeError, KeyError) as error:
+        raise ValueError(f"--backbone {args.backbone} / --preset {args.preset}: {error}") from error
+    checks = [("--backbone", "--encoder-kwargs", config.encoder, dict(config.encoder_kwargs))]
+    if not args.no_distill:
+        if args.teacher_kwargs is not None:
+            kwargs = dict(args.teacher_kwargs)
+        elif args.teacher_backbone == config.encoder:
+            kwargs = dict(config.encoder_kwargs)
+        else:
+            kwargs = {}
+        checks.append(("--teacher-backbone", "--teacher-kwargs", args.teacher_backbone, kwargs))
+    import timm
+
+    for flag, kwargs_flag, name, kwargs in checks:
+        if not timm.is_model(name):
+            close = timm.list_models(f"{name.split('_')[0]}_*")[:5] if "_" in name else []
+            raise ValueError(f"{flag} {name}: not a timm model" + (f" (e.g. {', '.join(close)})" if close else ""))
+        try:
+            with torch.device("meta"):
+                build_encoder(name, img_size=tuple(args.img_size), pretrained=False, **kwargs)
+        except TypeError as error:
+            if "img_size" in str(error):  # e.g. a ResNet: no img_size argument
+                error = f"not a timm ViT ({error}); expected a VisionTransformer/Eva-style model such as vit_*"
+            elif "not a timm ViT" not in str(error):
+                error = f"{error} (check {kwargs_flag} {json.dumps(kwargs)})"
+            raise ValueError(f"{flag} {name}: {error}") from None
+        except (ValueError, RuntimeError, AssertionError) as error:
+            raise ValueError(f"{flag} {name} with {kwargs_flag} {json.dumps(kwargs)}: {error}") from error

@@ -1,0 +1,344 @@
+"""The command line of ``train_ms2.py``: the parser (argparse groups) and the resolution of the flags that were
+not given (a resumed run's or a checkpoint's settings, then ``--synthetic``, then the MS^2 defaults), checked."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from rgbhs.checkpoint import plain_value
+from rgbhs.config import (
+    ARCHITECTURE,
+    PLAIN_DEFAULTS,
+    REAL_DEFAULTS,
+    RESTORED,
+    SYNTHETIC_CONFIG,
+    VERIFICATION_CHOICES,
+    apply_config,
+    read_config_file,
+)
+from rgbhs.data.loader import WORKERS_CAP
+from rgbhs.data.ms2 import PREPROCESS_CHOICES
+from rgbhs.models.config import MATCHING_FEATURES
+from thermo_distill.functional import MIN_TEMPERATURE
+
+
+def _json_object(text: str) -> dict[str, Any]:
+    """argparse type of --encoder-kwargs / --teacher-kwargs: a JSON object with string keys."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise argparse.ArgumentTypeError(
+            f"not valid JSON ({error.msg} at position {error.pos}): {text!r}; expected an object such as "
+            '\'{"embed_dim": 96, "depth": 6, "num_heads": 3}\''
+        ) from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object {{...}}, got {type(value).__name__}: {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line; every flag whose default depends on --synthetic/--mode/--resume parses to None."""
+    p = argparse.ArgumentParser(
+        prog="train_ms2.py",
+        description="Train / evaluate RGB-HS (thermal depth with hierarchical supervision from an RGB teacher) "
+        "and its MSCRF baselines on MS^2, mono or stereo. Defaults in [brackets]; see docs/ms2.md.",
+    )
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="a YAML file of flags (examples/configs/ has one per row of the paper's tables; 'base:' inherits "
+        "another file); flags on the command line override it. Every run writes its resolved flags to "
+        "<output-dir>/config.yaml, which --config reads again",
+    )
+    g = p.add_argument_group("data")
+    g.add_argument("--data-root", type=Path, default=None, help="MS^2 root (split files, sync_data/, proj_depth/)")
+    g.add_argument(
+        "--synthetic",
+        action="store_true",
+        default=None,
+        help="write a synthetic MS^2 tree (under --data-root, else once into --data-cache) and pick a CPU-sized "
+        "configuration that explicit flags override",
+    )
+    g.add_argument(
+        "--data-cache",
+        type=Path,
+        default=None,
+        help="--synthetic without --data-root: folder of the synthetic trees, one subfolder per tree (its seed, "
+        "sizes, frames and the writer's source), written on first use and reused [runs/synthetic_ms2]",
+    )
+    g.add_argument(
+        "--teacher-cache",
+        type=Path,
+        default=None,
+        help="--synthetic: folder of the pretrained synthetic RGB teacher, one subfolder per configuration "
+        "[runs/synthetic_teacher]",
+    )
+    g.add_argument(
+        "--rebuild-teacher",
+        action="store_true",
+        default=None,
+        help="--synthetic: pretrain the synthetic RGB teacher again even when the cache holds it",
+    )
+    g.add_argument(
+        "--no-comparison",
+        action="store_true",
+        default=None,
+        help="--synthetic: skip the second run, the same network from the same initialization without the teacher",
+    )
+    g.add_argument("--depth-folder", default=None, help="ground-truth folder under proj_depth/<seq>/thr/")
+    g.add_argument("--img-size", type=int, nargs=2, default=None, metavar=("H", "W"), help="input size [256 640]")
+    g.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help=f"DataLoader workers per process [the CPUs of the process's affinity / processes per node - 1, at most "
+        f"{WORKERS_CAP}; --synthetic 0]",
+    )
+    g.add_argument(
+        "--preprocess",
+        choices=PREPROCESS_CHOICES,
+        default=None,
+        help="where the thermal percentile clip, the normalizations and the RGB confidence run: in the loader "
+        "workers, or batched on the training device (the workers then only decode and resample) [worker]",
+    )
+    g = p.add_argument_group("model")
+    g.add_argument("--mode", choices=("mono", "stereo"), default=None, help="mono or stereo network [mono]")
+    g.add_argument("--backbone", default=None, help="timm encoder of the thermal student [vit_base_patch16_dinov3]")
+    g.add_argument("--teacher-backbone", default=None, help="timm encoder of the RGB teacher [= --backbone]")
+    g.add_argument(
+        "--preset",
+        choices=("vit_s", "vit_b", "vit_l", "tiny"),
+        default=None,
+        help="MSCRF decoder/encoder preset (rgbhs.models.config.PRESETS) [from --backbone]",
+    )
+    g.add_argument(
+        "--encoder-kwargs",
+        type=_json_object,
+        default=None,
+        help="JSON dict of extra timm.create_model arguments of the student encoder (and of the teacher when it is "
+        'the same model), e.g. \'{"embed_dim": 96, "depth": 6, "num_heads": 3}\'',
+    )
+    g.add_argument(
+        "--teacher-kwargs",
+        type=_json_object,
+        default=None,
+        help="JSON dict of extra timm.create_model arguments of the teacher [the student's when the same model]",
+    )
+    g.add_argument("--weights", type=Path, default=None, help="local checkpoint of the student encoder")
+    g.add_argument("--teacher-weights", type=Path, default=None, help="local checkpoint of the teacher encoder")
+    g.add_argument(
+        "--allow-partial-weights",
+        action="store_true",
+        default=None,
+        help="load a --weights/--teacher-weights file that does not fit the encoder exactly (tensors missing, or "
+        "non-zero ones dropped) instead of stopping; the counts are printed as a warning",
+    )
+    g.add_argument(
+        "--pretrained",
+        action="store_true",
+        default=None,
+        help="let timm download pretrained weights for an encoder without a weights file (needs a network)",
+    )
+    g.add_argument(
+        "--max-disp", type=int, default=None, help="stereo: largest disparity of the network [192; --synthetic 32]"
+    )
+    g.add_argument(
+        "--matching-features",
+        choices=MATCHING_FEATURES,
+        default=None,
+        help="stereo: features of the cost volumes, a small conv stem on the thermal image or the reassembled ViT "
+        "features (MSCRF's literal design) [stem]",
+    )
+    g = p.add_argument_group("training")
+    g.add_argument("--epochs", type=int, default=None, help="epochs [30 mono, 40 stereo]")
+    g.add_argument("--batch-size", type=int, default=None, help="images per process and step [6 mono, 4 stereo]")
+    g.add_argument("--lr", type=float, default=None, help="AdamW learning rate [1e-4]")
+    g.add_argument("--weight-decay", type=float, default=None, help="AdamW weight decay [0.01, torch's default]")
+    g.add_argument("--max-steps", type=int, default=None, help="at most this many batches an epoch [5000]")
+    g.add_argument("--amp", action="store_true", default=None, help="autocast: bf16 on CPU, fp16 + GradScaler on CUDA")
+    g.add_argument("--seed", type=int, default=None, help="seed of everything (init, sampling, augmentation) [0]")
+    g.add_argument("--log-every", type=int, default=None, help="log the training losses every N steps [10]")
+    g = p.add_argument_group("hierarchical supervision (paper Eq. 2-12)")
+    g.add_argument("--no-distill", action="store_true", default=None, help="no teacher: the MSCRF + ViT baseline")
+    g.add_argument("--no-map", action="store_true", default=None, help="lambda_map = 0 (Table 4: latent only)")
+    g.add_argument("--no-latent", action="store_true", default=None, help="lambda_cos = lambda_kl = 0 (map only)")
+    g.add_argument("--lambda-map", type=float, default=None, help="weight of the correlation loss [0.5]")
+    g.add_argument("--lambda-cos", type=float, default=None, help="weight of the cosine loss [1.0]")
+    g.add_argument("--lambda-kl", type=float, default=None, help="weight of the KL loss [0.1]")
+    g.add_argument("--temperature", type=float, default=None, help="softmax temperature of the KL loss [1.0]")
+    g.add_argument(
+        "--verification",
+        choices=VERIFICATION_CHOICES,
+        default=None,
+        help="how the RGB confidence is applied (none = Table 5 without verification) [weight]",
+    )
+    g.add_argument(
+        "--align-layers",
+        type=int,
+        nargs="+",
+        default=None,
+        help="student block indices to align (negative allowed) [every block]",
+    )
+    g = p.add_argument_group("evaluation and output")
+    g.add_argument("--output-dir", type=Path, default=None, help="[runs/ms2_<mode> or runs/synthetic_<mode>]")
+    g.add_argument("--median-scaling", action="store_true", default=None, help="per-image median scaling")
+    g.add_argument("--resume", type=Path, default=None, help="continue a run exactly from its last.pt (or best.pt)")
+    g.add_argument("--eval-only", action="store_true", default=None, help="evaluate --checkpoint on the test sets")
+    g.add_argument("--checkpoint", type=Path, default=None, help="student.pt, best.pt or last.pt to evaluate")
+    g.add_argument(
+        "--profile",
+        action="store_true",
+        default=None,
+        help="print parameters (M), FLOPs and ms per image of the thermal model (paper Table 6) and exit; also the "
+        "ms per image of the model exported to ONNX (onnxruntime, CPU) next to eager PyTorch on the CPU",
+    )
+    g.add_argument(
+        "--no-onnx", action="store_true", default=None, help="--profile: skip the ONNX export and its CPU timing"
+    )
+    g.add_argument("--num-vis", type=int, default=None, help="PNGs saved per evaluated split [4]")
+    return p
+
+
+def parse_command_line(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The parsed flags, with those of ``--config`` set where the command line gave none."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.config is not None:
+        apply_config(args, parser, read_config_file(args.config))
+    return args
+
+
+def resolve_args(args: argparse.Namespace, saved: Mapping[str, Any] | None = None) -> argparse.Namespace:
+    """Fill the flags that were not given: from ``saved`` (a resumed run's or a checkpoint's settings), then the
+    --synthetic configuration, then the MS^2 defaults; then check everything. ``args.explicit`` lists the given ones.
+
+    Raises:
+        ValueError: a flag value or a combination of flags that cannot work.
+    """
+    out = argparse.Namespace(**vars(args))
+    out.explicit = sorted(k for k, v in vars(args).items() if v is not None)
+    if saved and getattr(args, "resume", None) is not None:
+        _check_resume_flags(out, saved)
+    if saved:
+        for key in RESTORED:
+            if key == "synthetic" and out.data_root is not None:
+                continue  # an explicit dataset wins over the synthetic one the checkpoint was trained on
+            if getattr(out, key, None) is None and key in saved and saved[key] is not None:
+                value = saved[key]
+                setattr(out, key, Path(value) if key == "teacher_weights" else value)
+    for key, value in PLAIN_DEFAULTS.items():
+        if getattr(out, key) is None:
+            setattr(out, key, value)
+    table = SYNTHETIC_CONFIG if out.synthetic else REAL_DEFAULTS
+    # An explicit --backbone replaces the synthetic tiny encoder (and its preset) unless a preset is given too.
+    backbone_given = "backbone" in out.explicit and (not saved or saved.get("backbone") != out.backbone)
+    for key, value in table.items():
+        if getattr(out, key) is None:
+            if key in ("preset", "encoder_kwargs") and backbone_given and out.synthetic:
+                continue
+            setattr(out, key, value[out.mode] if isinstance(value, dict) and key != "encoder_kwargs" else value)
+    if out.teacher_backbone is None:
+        out.teacher_backbone = out.backbone
+    if out.preset is None:
+        out.preset = _preset_for(out.backbone)
+    out.img_size = tuple(int(s) for s in out.img_size)
+    if out.align_layers is not None:
+        out.align_layers = [int(i) for i in out.align_layers]
+    _validate(out)
+    return out
+
+
+def _check_resume_flags(args: argparse.Namespace, saved: Mapping[str, Any]) -> None:
+    """Refuse, with --resume, flags that would silently not apply (the architecture, --weights)."""
+    if args.weights is not None:
+        raise ValueError(
+            f"--weights {args.weights} with --resume: the student's weights come from {args.resume}; "
+            "to start a new run from an encoder checkpoint, leave out --resume"
+        )
+    for key in ARCHITECTURE:
+        given = getattr(args, key, None)
+        if given is None or key not in saved:
+            continue
+        normalized = plain_value(tuple(given) if isinstance(given, list) else given)
+        if normalized != saved[key]:
+            raise ValueError(
+                f"--{key.replace('_', '-')} {normalized} with --resume: {args.resume} was trained with "
+                f"{saved[key]}; the architecture of a resumed run cannot change (start a new run instead)"
+            )
+
+
+def _preset_for(backbone: str) -> str:
+    name = backbone.lower()
+    if "large" in name or "vitl" in name:
+        return "vit_l"
+    if "small" in name or "vits" in name:
+        return "vit_s"
+    return "vit_b"
+
+
+def _validate(a: argparse.Namespace) -> None:
+    def need(ok: bool, message: str) -> None:
+        if not ok:
+            raise ValueError(message)
+
+    h, w = a.img_size
+    need(h > 0 and w > 0 and h % 16 == 0 and w % 16 == 0, f"--img-size must be positive multiples of 16, got {h} {w}")
+    for name in ("epochs", "batch_size", "max_steps", "log_every"):
+        need(getattr(a, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(a, name)}")
+    need(a.workers >= 0, f"--workers must be >= 0, got {a.workers}")
+    need(a.num_vis >= 0, f"--num-vis must be >= 0, got {a.num_vis}")
+    need(a.lr > 0 and math.isfinite(a.lr), f"--lr must be a positive number, got {a.lr}")
+    need(
+        a.weight_decay >= 0 and math.isfinite(a.weight_decay),
+        f"--weight-decay must be a finite number >= 0, got {a.weight_decay}",
+    )
+    for name in ("lambda_map", "lambda_cos", "lambda_kl"):
+        value = getattr(a, name)
+        need(value >= 0 and math.isfinite(value), f"--{name.replace('_', '-')} must be >= 0, got {value}")
+    need(
+        a.temperature >= MIN_TEMPERATURE and math.isfinite(a.temperature),
+        f"--temperature must be a finite number >= {MIN_TEMPERATURE} (smaller ones overflow the KL logits "
+        f"features / T: NaN at the first step), got {a.temperature}",
+    )
+    need(a.max_disp >= 32 and a.max_disp % 32 == 0, f"--max-disp must be a positive multiple of 32, got {a.max_disp}")
+    for name in ("encoder_kwargs", "teacher_kwargs"):
+        value = getattr(a, name)
+        need(
+            value is None or isinstance(value, dict), f"--{name.replace('_', '-')} must be a JSON object, got {value!r}"
+        )
+    if not a.no_distill:
+        need(
+            not (a.no_map and a.no_latent),
+            "--no-map together with --no-latent leaves no alignment term: use --no-distill for the baseline",
+        )
+        weights = (
+            0.0 if a.no_map else a.lambda_map,
+            0.0 if a.no_latent else a.lambda_cos,
+            0.0 if a.no_latent else a.lambda_kl,
+        )
+        need(
+            any(w > 0 for w in weights),
+            f"--lambda-map {weights[0]}, --lambda-cos {weights[1]} and --lambda-kl {weights[2]} leave no alignment "
+            "term (the teacher would run for nothing): use --no-distill for the baseline",
+        )
+    if a.eval_only:
+        need(a.checkpoint is not None, "--eval-only needs --checkpoint PATH (student.pt, best.pt or last.pt)")
+        need(a.resume is None, "--eval-only and --resume exclude each other")
+    elif a.checkpoint is not None and not a.profile:
+        raise ValueError("--checkpoint is read by --eval-only or --profile; to continue training use --resume")
+    for flag, path in (("--weights", a.weights), ("--teacher-weights", a.teacher_weights)):
+        if path is not None and not Path(path).exists():  # a file, or a folder holding one (thermo_distill.weights)
+            raise FileNotFoundError(f"{flag}: no such file or folder: {path}")
+    for flag, path in (("--resume", a.resume), ("--checkpoint", a.checkpoint)):
+        if path is not None and not Path(path).is_file():
+            raise FileNotFoundError(f"{flag}: no such checkpoint file: {path}")
+    if not a.synthetic and not a.profile:
+        need(a.data_root is not None, "give --data-root PATH (an MS^2 root) or --synthetic")
+        if not Path(a.data_root).is_dir():
+            raise FileNotFoundError(f"--data-root: no such folder: {a.data_root}")

@@ -1,0 +1,286 @@
+"""The training loop of ``train_ms2.py``: one run from its arguments, with validation, checkpoints, resume, and
+the test evaluation of the best epoch."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from torch.utils.data import DistributedSampler
+
+from rgbhs.build import TrainNet, autocast, build_student, build_supervision, build_teacher, unwrap
+from rgbhs.checkpoint import (
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    atomic_save,
+    load_checkpoint,
+    reconcile_best,
+    saved_args,
+    settings_of,
+    student_checkpoint,
+)
+from rgbhs.cli import build_parser
+from rgbhs.config import write_resolved_config
+from rgbhs.data.loader import device_batch, make_dataset, make_loader
+from rgbhs.evaluate import check_finite_metrics, check_has_ground_truth, evaluate, evaluate_tests
+from rgbhs.log import Logger, progress
+from rgbhs.models.config import MSCRFConfig
+from rgbhs.models.mscrf import build_mscrf
+from rgbhs.runtime import Runtime, rng_state, set_rng_state
+from rgbhs.tables import report_results
+
+
+def _random_init_warning(args: argparse.Namespace, rt: Runtime) -> None:
+    random_parts = []
+    if args.weights is None and not args.pretrained:
+        random_parts.append("the thermal encoder")
+    if not args.no_distill and args.teacher_weights is None and not args.pretrained:
+        random_parts.append("the RGB teacher")
+    if random_parts:
+        verb = "start" if len(random_parts) > 1 else "starts"
+        rt.print(
+            f"WARNING: {' and '.join(random_parts)} {verb} from random weights (no --weights, --teacher-weights "
+            "or --pretrained). The paper's results need DINOv3 weights: a random teacher gives random targets. "
+            "Running anyway."
+        )
+
+
+def _check_finite_weights(net: nn.Module, step: int, epoch: int) -> None:
+    """Non-finite weights end the run (before they are saved): an error naming the step and the tensors."""
+    bad, total = [], 0
+    for name, tensor in unwrap(net).state_dict().items():
+        if tensor.is_floating_point():
+            total += 1
+            if not bool(torch.isfinite(tensor).all()):
+                bad.append(name)
+    if bad:
+        raise FloatingPointError(
+            f"{len(bad)} of {total} weight tensors are non-finite after step {step} (epoch {epoch + 1}), e.g. "
+            f"{bad[:3]}; nothing was saved for this epoch (lower --lr, check --weight-decay and the data)"
+        )
+
+
+def _apply_resume_flags(
+    args: argparse.Namespace, saved: Mapping[str, Any], optimizer: torch.optim.Optimizer, scheduler: Any
+) -> list[str]:
+    """Apply --lr, --weight-decay (and report --epochs) given with --resume: the loaded optimizer and scheduler
+    states would otherwise silently keep the checkpoint's values. Returns the log lines."""
+    lines = []
+    if "lr" in args.explicit and saved.get("lr") not in (None, args.lr):
+        # the cosine schedule keeps its position and restarts from the new base lr
+        scheduler.base_lrs = [args.lr for _ in optimizer.param_groups]
+        t_cur, t_i, eta_min = scheduler.T_cur, scheduler.T_i, scheduler.eta_min
+        lr_now = eta_min + (args.lr - eta_min) * (1 + math.cos(math.pi * t_cur / t_i)) / 2
+        for group in optimizer.param_groups:
+            group["lr"], group["initial_lr"] = lr_now, args.lr
+        scheduler._last_lr = [lr_now for _ in optimizer.param_groups]
+        lines.append(f"resume: --lr {args.lr:g} applied (was {saved['lr']:g}): this epoch's lr {lr_now:.3g}")
+    if "weight_decay" in args.explicit and saved.get("weight_decay") not in (None, args.weight_decay):
+        for group in optimizer.param_groups:
+            group["weight_decay"] = args.weight_decay
+        lines.append(f"resume: --weight-decay {args.weight_decay:g} applied (was {saved['weight_decay']:g})")
+    if "epochs" in args.explicit and saved.get("epochs") not in (None, args.epochs):
+        lines.append(f"resume: --epochs {args.epochs} applied (was {saved['epochs']})")
+    return lines
+
+
+def train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None, root: Path) -> int:
+    output_dir = Path(args.output_dir)
+    stereo = args.mode == "stereo"
+    distill = not args.no_distill
+    if ckpt is None:
+        _random_init_warning(args, rt)
+    if rt.main:
+        write_resolved_config(args, build_parser(), output_dir / "config.yaml")
+
+    train_set = make_dataset(args, root, "train", train=True, with_rgb=distill)
+    val_set = make_dataset(args, root, "val", train=False, with_rgb=False)
+    per_rank = len(train_set) // rt.world
+    if per_rank < args.batch_size:
+        raise ValueError(
+            f"the train split has {len(train_set)} samples, {per_rank} per process: fewer than --batch-size "
+            f"{args.batch_size} (training drops incomplete batches)"
+        )
+    sampler = DistributedSampler(
+        train_set, num_replicas=rt.world, rank=rt.rank, shuffle=True, seed=args.seed, drop_last=True
+    )
+    check_has_ground_truth(val_set, "val")
+    train_loader = make_loader(train_set, args, rt, train=True, sampler=sampler)
+    val_loader = make_loader(val_set, args, rt, train=False)
+    steps_per_epoch = min(len(train_loader), args.max_steps)
+
+    if ckpt is not None:
+        model = build_mscrf(MSCRFConfig.from_dict(ckpt["model_config"]))
+        model.load_state_dict(ckpt["model"])
+    else:
+        model = build_student(args)
+    model = model.to(rt.device)
+    hs = None
+    if distill:
+        teacher = build_teacher(args, model.config).to(rt.device)
+        hs = build_supervision(args, teacher, model).to(rt.device)
+        if ckpt is not None and ckpt.get("wrapper") is not None:
+            hs.load_state_dict(ckpt["wrapper"])
+    net: nn.Module = TrainNet(model, hs, stereo)
+    if rt.distributed:
+        net = nn.parallel.DistributedDataParallel(net, device_ids=[rt.local_rank] if rt.device.type == "cuda" else None)
+    params = [p for p in unwrap(net).parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
+    # MSCRF: cosine annealing with warm restarts every 10 epochs down to 1e-6, stepped once an epoch.
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(optimizer, T_0=10, T_mult=1, eta_min=1e-6)
+    scaler = torch.amp.GradScaler("cuda") if args.amp and rt.device.type == "cuda" else None
+
+    start_epoch, step, best_val, best_epoch = 0, 0, math.inf, -1
+    depth_sum, depth_count = 0.0, 0.0
+    if ckpt is not None:
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        if scaler is not None and ckpt.get("scaler"):
+            scaler.load_state_dict(ckpt["scaler"])
+        start_epoch, step = int(ckpt["epoch"]), int(ckpt["step"])
+        best_val, best_epoch = float(ckpt["best_val"]), int(ckpt["best_epoch"])
+        depth_sum, depth_count = float(ckpt["train_depth_sum"]), float(ckpt["train_depth_count"])
+        set_rng_state(ckpt["rng"])
+        if rt.main:
+            done = reconcile_best(Path(args.resume), ckpt, output_dir)
+            if done:
+                rt.print(f"WARNING: {done}")
+        rt.barrier()
+        rt.print(f"resumed {args.resume}: epoch {start_epoch}, step {step}, best val AbsRel {best_val:.4f}")
+        for line in _apply_resume_flags(args, ckpt.get("args") or {}, optimizer, scheduler):
+            rt.print(line)
+
+    h, w = args.img_size
+    rt.print(
+        f"{'RGB-HS' if distill else 'MSCRF (no distillation)'} {args.mode}: student {model.config.encoder} "
+        f"({sum(p.numel() for p in model.parameters()) / 1e6:.2f} M params), "
+        + (f"teacher {args.teacher_backbone}, layers {list(hs.layers)} -> {list(hs.teacher_layers)}, " if hs else "")
+        + f"{h}x{w}, {len(train_set)} train / {len(val_set)} val images, {steps_per_epoch} steps x {args.epochs} "
+        f"epochs, batch {args.batch_size} x {rt.world} process(es), {rt.device}, {args.workers} loader worker(s) a "
+        f"process (preprocessing on the {'device' if args.preprocess == 'device' else 'workers'}, PNGs decoded by "
+        f"{train_set.png_decoder}); output {output_dir}"
+    )
+    logger = Logger(output_dir, rt, append=ckpt is not None, resume_step=step if ckpt is not None else None)
+
+    def checkpoint(epoch: int, val_metrics: Mapping[str, float]) -> dict[str, Any]:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "version": CHECKPOINT_VERSION,
+            "kind": "train",
+            "model_config": model.config.to_dict(),
+            "model": model.state_dict(),
+            "wrapper": hs.state_dict() if hs is not None else None,
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "scaler": scaler.state_dict() if scaler is not None else None,
+            "epoch": epoch,
+            "step": step,
+            "best_val": best_val,
+            "best_epoch": best_epoch,
+            "val_metrics": dict(val_metrics),
+            "train_depth_sum": depth_sum,
+            "train_depth_count": depth_count,
+            "train_mean_depth": depth_sum / max(depth_count, 1.0),
+            "rng": rng_state(),
+            "args": saved_args(args),
+            "settings": settings_of(args),
+        }
+
+    try:
+        for epoch in range(start_epoch, args.epochs):
+            net.train()
+            sampler.set_epoch(epoch)
+            train_set.set_epoch(epoch)
+            lr = optimizer.param_groups[0]["lr"]
+            bar = progress(train_loader, rt, f"epoch {epoch + 1}/{args.epochs}", total=steps_per_epoch)
+            seen_depth = torch.zeros(2, dtype=torch.float64, device=rt.device)  # sum, count of valid gt pixels
+            for index, batch in enumerate(bar):
+                if index >= steps_per_epoch:
+                    break
+                batch = device_batch(batch, args, rt.device)
+                with autocast(args, rt.device):
+                    losses = net(batch)
+                optimizer.zero_grad(set_to_none=True)
+                if scaler is not None:
+                    scaler.scale(losses["loss"]).backward()
+                    scaler.step(optimizer)
+                    scaler.update()
+                else:
+                    losses["loss"].backward()
+                    optimizer.step()
+                step += 1
+                with torch.no_grad():
+                    valid = batch["depth"] > 1e-3
+                    seen_depth += torch.stack([batch["depth"][valid].double().sum(), valid.sum().double()])
+                if step % args.log_every == 0 or index == steps_per_epoch - 1:
+                    values = rt.mean({k: float(v.detach()) for k, v in losses.items()})
+                    if not math.isfinite(values["loss"]):
+                        raise FloatingPointError(f"the training loss is {values['loss']} at step {step}")
+                    logger.log("train", step, {**values, "lr": lr}, epoch=epoch)
+                    if hasattr(bar, "set_postfix"):
+                        bar.set_postfix(loss=f"{values['loss']:.3f}")
+            scheduler.step()
+            _check_finite_weights(net, step, epoch)
+            epoch_sum, epoch_count = rt.sum(seen_depth.tolist())  # the mean-depth baseline sees every rank's data
+            depth_sum, depth_count = depth_sum + epoch_sum, depth_count + epoch_count
+            rt.sync_buffers(model)  # BatchNorm statistics of rank 0 (the saved ones) for validation on every rank
+
+            val = evaluate(
+                model,
+                val_loader,
+                args,
+                rt,
+                desc="val",
+                vis_prefix=output_dir / "vis" / f"val_e{epoch + 1:03d}",
+            )["metrics"]
+            check_finite_metrics(val, f"the val metrics after epoch {epoch + 1} (step {step})")
+            logger.log("val", step, val, epoch=epoch)
+            improved = val["abs_rel"] < best_val
+            if improved:
+                best_val, best_epoch = val["abs_rel"], epoch + 1
+            rt.print(
+                f"epoch {epoch + 1}/{args.epochs}: val AbsRel {val['abs_rel']:.4f} RMSE {val['rmse']:.3f}"
+                + (f" EPE {val['epe']:.3f}" if stereo else "")
+                + (" (best)" if improved else f" (best {best_val:.4f} at epoch {best_epoch})")
+            )
+            if rt.main:
+                state = checkpoint(epoch + 1, val)
+                atomic_save(state, output_dir / "last.pt")
+                if improved:
+                    atomic_save(state, output_dir / "best.pt")
+            rt.barrier()
+    except BaseException:
+        logger.close()
+        raise
+
+    # The test evaluation and student.pt are of the best epoch's weights.
+    best_path = output_dir / "best.pt"
+    if best_path.is_file():
+        best = load_checkpoint(best_path)
+        if int(best["epoch"]) != best_epoch:  # the run wrote both: another process changed best.pt
+            raise ValueError(f"{best_path} holds epoch {best['epoch']} but this run's best epoch is {best_epoch}")
+        model.load_state_dict(best["model"])
+        best_epoch = int(best["epoch"])
+    else:
+        rt.print("WARNING: no best.pt (validation never improved): testing the last weights")
+    if hs is not None:
+        hs.remove()
+    mean_depth = depth_sum / max(depth_count, 1.0)
+    results, baselines = evaluate_tests(model, args, rt, root, mean_depth, output_dir / "vis")
+    for split, values in results.items():
+        check_finite_metrics(values, f"the {split} metrics of the best epoch {best_epoch} (step {step})")
+    if rt.main:
+        atomic_save(
+            student_checkpoint(model, args, {"epoch": best_epoch, "train_mean_depth": mean_depth}),
+            output_dir / "student.pt",
+        )
+    for split, values in results.items():
+        logger.log(f"test_{split}" if not split.startswith("test") else split, step, values)
+    logger.close()
+    report_results(args, rt, results, baselines, mean_depth, output_dir)
+    return 0

@@ -1,0 +1,95 @@
+"""``--config`` files: one per row of the paper's tables, flags override them, the resolved file reads back."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pytest
+
+from rgbhs.cli import build_parser, parse_command_line, resolve_args
+from rgbhs.config import read_config_file, write_resolved_config
+
+pytest.importorskip("yaml")
+
+CONFIGS = Path(__file__).resolve().parent.parent / "examples" / "configs"
+# Each table row's file against the flags that README / docs/ms2.md gave for it before the files existed.
+ROWS = {
+    "t1_rgbhs_mono.yaml": [],
+    "t1_rgbhs_stereo.yaml": ["--mode", "stereo"],
+    "t3_mscrf_vits.yaml": ["--mode", "stereo", "--no-distill", "--backbone", "vit_small_patch16_dinov3"],
+    "t3_mscrf_vitb.yaml": ["--mode", "stereo", "--no-distill", "--backbone", "vit_base_patch16_dinov3"],
+    "t3_mscrf_vitl.yaml": ["--mode", "stereo", "--no-distill", "--backbone", "vit_large_patch16_dinov3"],
+    "t4_map_only.yaml": ["--mode", "stereo", "--verification", "none", "--no-latent"],
+    "t4_latent_only.yaml": ["--mode", "stereo", "--verification", "none", "--no-map"],
+    "t4_both.yaml": ["--mode", "stereo", "--verification", "none"],
+    "t5_without_verification.yaml": ["--mode", "stereo", "--verification", "none"],
+    "t5_with_verification.yaml": ["--mode", "stereo"],
+    "t2_clean_mono.yaml": ["--depth-folder", "SET_THE_CLEAN_DEPTH_FOLDER"],
+}
+IGNORED = {"config", "explicit", "output_dir", "teacher_backbone"}
+
+
+def _resolved(argv: list[str]) -> dict:
+    args = resolve_args(parse_command_line(argv))
+    return {k: v for k, v in vars(args).items() if k not in IGNORED}
+
+
+def test_every_config_file_is_a_row_that_is_tested() -> None:
+    assert {p.name for p in CONFIGS.glob("*.yaml")} == set(ROWS) | {"paper.yaml", "t6_profile.yaml"}
+
+
+@pytest.mark.parametrize("name", sorted(ROWS))
+def test_a_table_row_file_resolves_to_the_documented_flags(name: str, tmp_path: Path) -> None:
+    common = ["--data-root", str(tmp_path)]
+    from_file = _resolved(["--config", str(CONFIGS / name), *common])
+    from_flags = _resolved([*ROWS[name], *common])
+    assert from_file == from_flags
+    assert resolve_args(parse_command_line(["--config", str(CONFIGS / name), *common])).teacher_backbone == (
+        "vit_base_patch16_dinov3"
+    )  # the teacher of every row is ViT-B/16
+
+
+def test_flags_override_the_file_and_the_file_overrides_defaults(tmp_path: Path) -> None:
+    args = resolve_args(
+        parse_command_line(
+            ["--config", str(CONFIGS / "t4_map_only.yaml"), "--data-root", str(tmp_path), "--lr", "3e-4"]
+        )
+    )
+    assert args.lr == 3e-4 and args.no_latent is True and args.verification == "none" and args.mode == "stereo"
+    assert args.output_dir == Path("runs/t4_map")
+
+
+def test_bad_files_are_refused_with_what_is_wrong(tmp_path: Path) -> None:
+    cases = {
+        "lambda-mapp: 0.5\n": "unknown key",
+        "mode: trinocular\n": "mode must be one of",
+        "no-map: yes please\n": "switch",
+        "img-size: 256\n": "list of 2",
+        "lr: fast\n": "could not convert|must be a number|invalid",
+        "- 1\n- 2\n": "mapping",
+    }
+    for number, (text, message) in enumerate(cases.items()):
+        path = tmp_path / f"bad{number}.yaml"
+        path.write_text(text)
+        with pytest.raises(ValueError, match=message):
+            parse_command_line(["--config", str(path)])
+    (tmp_path / "a.yaml").write_text("base: b.yaml\n")
+    (tmp_path / "b.yaml").write_text("base: a.yaml\n")
+    with pytest.raises(ValueError, match="include it again"):
+        read_config_file(tmp_path / "a.yaml")
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        parse_command_line(["--config", str(tmp_path / "missing.yaml")])
+
+
+def test_the_resolved_configuration_reads_back_as_the_same_run(tmp_path: Path) -> None:
+    argv = ["--config", str(CONFIGS / "t4_latent_only.yaml"), "--data-root", str(tmp_path), "--epochs", "3"]
+    args = resolve_args(parse_command_line(argv))
+    written = tmp_path / "config.yaml"
+    write_resolved_config(args, build_parser(), written)
+    again = resolve_args(parse_command_line(["--config", str(written)]))
+    skip = {"config", "explicit"}
+    assert {k: v for k, v in vars(again).items() if k not in skip} == {
+        k: v for k, v in vars(args).items() if k not in skip
+    }
+    assert isinstance(again, argparse.Namespace) and again.epochs == 3
