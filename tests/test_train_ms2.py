@@ -347,6 +347,11 @@ def test_clear_errors(mono_run: dict, tmp_path: Path) -> None:
     torch.save({"weights": torch.zeros(1)}, junk)
     with pytest.raises(ValueError, match="not a checkpoint of examples/train_ms2.py"):
         train_ms2.main(["--eval-only", "--checkpoint", str(junk), "--data-root", root])
+    cut = tmp_path / "cut.pt"  # a student.pt cut short by a failed copy: damaged, not "untrusted"
+    cut.write_bytes((mono_run["out"] / "student.pt").read_bytes()[:5000])
+    with pytest.raises(ValueError, match=r"cannot read checkpoint: .*cut\.pt is damaged") as info:
+        train_ms2.main(["--eval-only", "--checkpoint", str(cut), "--data-root", root])
+    assert "weights_only=False" not in str(info.value)
     with pytest.raises(ValueError, match="--resume needs last.pt or best.pt"):
         train_ms2.main(["--resume", str(mono_run["out"] / "student.pt"), "--data-root", root,
                         "--output-dir", str(tmp_path / "r")])  # fmt: skip

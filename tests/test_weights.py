@@ -301,6 +301,60 @@ def test_bad_files(tmp_path):
     assert "PARTIAL" in str(report)
 
 
+def test_compiled_model_keys_load_under_any_prefix(meta_source, tmp_path):
+    """torch.compile's state_dict (``_orig_mod.``), alone, under DDP's ``module.`` and inside a model's ``encoder``."""
+    state = meta_source.state_dict()
+    compiled = torch.compile(meta_source)  # its state_dict has the _orig_mod. prefix; nothing is compiled yet
+    layouts = {
+        "compiled": compiled.state_dict(),
+        "ddp of compiled": {"module." + k: v for k, v in compiled.state_dict().items()},
+        "compiled model, encoder inside": {"_orig_mod.encoder." + k: v for k, v in state.items()},
+        "model with a compiled encoder": {"encoder._orig_mod." + k: v for k, v in state.items()},
+    }
+    for name, layout in layouts.items():
+        assert any("_orig_mod." in k for k in layout), name
+        torch.save({"model": layout}, tmp_path / "c.pt")
+        fresh = _timm("vit_small_patch16_dinov3_qkvb", (32, 32), embed_dim=32, mlp_ratio=2)
+        report = load_encoder_weights(fresh, tmp_path / "c.pt")
+        assert report.compiled and report.loaded == report.expected == len(state), name
+        assert "torch.compile keys" in str(report)
+        assert _max_diff(meta_source, fresh, (32, 32)) == 0.0, name
+    fresh = _timm("vit_small_patch16_dinov3_qkvb", (32, 32), embed_dim=32, mlp_ratio=2)
+    torch.save({"net._orig_mod.backbone." + k: v for k, v in state.items()}, tmp_path / "d.pt")
+    with pytest.raises(WeightsError, match="no known encoder layout"):
+        load_encoder_weights(fresh, tmp_path / "d.pt")  # 'net.backbone.' is not detected: it must be named
+    assert load_encoder_weights(fresh, tmp_path / "d.pt", prefix="net._orig_mod.backbone.").loaded == len(state)
+
+
+def test_non_finite_weights_are_refused_naming_the_tensor(meta_source, tmp_path):
+    state = {k: v.clone() for k, v in meta_source.state_dict().items()}
+    state["blocks.1.mlp.fc1.weight"][3, 5] = float("nan")
+    state["norm.bias"][0] = float("inf")
+    torch.save(state, tmp_path / "nan.pt")
+    encoder = _timm("vit_small_patch16_dinov3_qkvb", (32, 32), embed_dim=32, mlp_ratio=2)
+    before = {k: v.clone() for k, v in encoder.state_dict().items()}
+    for strict in (True, False):
+        with pytest.raises(WeightsError, match=r"2 of \d+ tensors hold NaN or Inf.*blocks\.1\.mlp\.fc1\.weight \(1 of"):
+            load_encoder_weights(encoder, tmp_path / "nan.pt", strict=strict)
+    assert all(torch.equal(v, encoder.state_dict()[k]) for k, v in before.items())  # nothing was loaded
+
+
+def test_a_damaged_file_is_called_damaged_not_untrusted(meta_source, tmp_path):
+    torch.save(meta_source.state_dict(), tmp_path / "ok.pt")
+    data = (tmp_path / "ok.pt").read_bytes()
+    encoder = _timm("vit_small_patch16_dinov3_qkvb", (32, 32), embed_dim=32, mlp_ratio=2)
+    cases = {
+        "truncated.pt": data[: len(data) // 2],
+        "garbage.pt": bytes([0x80, 0x02]) + b"\x00not a pickle" * 8,
+        "zeros.pt": bytes(4096),
+    }
+    for name, content in cases.items():
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(WeightsError, match="is damaged or not a weights file") as info:
+            load_encoder_weights(encoder, tmp_path / name)
+        assert "weights_only=False" not in str(info.value) and name in str(info.value)
+
+
 def test_wrong_size_names_tensor(tmp_path):
     big = _timm("vit_small_patch16_dinov3", (32, 32), embed_dim=64, mlp_ratio=2)
     torch.save(big.state_dict(), tmp_path / "big.pt")
@@ -366,6 +420,14 @@ def test_cli_prints_one_line_per_file_and_refuses_partial(tmp_path, capsys, one_
     build.build_teacher(args, model.config)
     out = capsys.readouterr().out
     assert "PARTIAL" in out and "WARNING: --teacher-weights loaded only" in out and "--allow-partial-weights" in out
+
+    # --weights-prefix names a prefix the loader does not detect
+    torch.save({"net.backbone." + k: v for k, v in source.encoder.state_dict().items()}, tmp_path / "net.pt")
+    argv = ["--synthetic", "--preset", "tiny", "--img-size", "32", "64", "--weights", str(tmp_path / "net.pt")]
+    with pytest.raises(ValueError, match=r"^--weights: .*no known encoder layout"):
+        build.build_student(parse(argv))
+    build.build_student(parse([*argv, "--weights-prefix", "net.backbone."]))
+    assert "prefix 'net.backbone.'" in capsys.readouterr().out
 
     (tmp_path / "weights.txt").write_text("https://example.org/dinov3.pth\n")
     args = parse(

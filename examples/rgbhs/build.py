@@ -39,8 +39,9 @@ def _load_weights(encoder: nn.Module, path: Path, flag: str, args: argparse.Name
     """The strict loader with the flag's name in its errors; one printed line per file (rank 0), and a warning
     with the counts when --allow-partial-weights let a partial load through."""
     allow = bool(getattr(args, "allow_partial_weights", False))
+    prefix = getattr(args, flag[2:].replace("-", "_") + "_prefix", None)
     try:
-        report = load_encoder_weights(encoder, path, strict=not allow)
+        report = load_encoder_weights(encoder, path, strict=not allow, prefix=prefix)
     except (ValueError, FileNotFoundError) as error:
         raise type(error)(f"{flag}: {error}") from None
     if int(os.environ.get("RANK", "0")) == 0:

@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from rgbhs.config import RESTORED, SETTINGS
+from thermo_distill.weights import WeightsError, safe_torch_load
 
 CHECKPOINT_FORMAT = "thermo_distill/train_ms2"
 
@@ -50,9 +51,9 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     if not path.is_file():
         raise FileNotFoundError(f"no such checkpoint file: {path}")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # noqa: BLE001 - pickle, zip and torch errors alike mean "not ours"
-        raise ValueError(f"cannot read checkpoint {path}: {error}") from error
+        ckpt = safe_torch_load(path, what="checkpoint")
+    except WeightsError as error:  # damaged, text, or a pickle with Python objects: not a checkpoint of ours
+        raise ValueError(f"cannot read checkpoint: {error}") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(
             f"{path} is not a checkpoint of examples/train_ms2.py (expected a dict with format={CHECKPOINT_FORMAT!r}; "

@@ -132,6 +132,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--weights", type=Path, default=None, help="local checkpoint of the student encoder")
     g.add_argument("--teacher-weights", type=Path, default=None, help="local checkpoint of the teacher encoder")
+    for flag in ("--weights-prefix", "--teacher-weights-prefix"):
+        g.add_argument(
+            flag,
+            default=None,
+            metavar="PREFIX",
+            help=f"the key prefix of the encoder in the {flag[2:-7]} file (e.g. 'net.backbone.'), when it is "
+            "none of those detected (module., model.encoder., encoder., backbone., student., teacher. and their "
+            "pairs; torch.compile's _orig_mod. anywhere is always removed) [detected]",
+        )
     g.add_argument(
         "--allow-partial-weights",
         action="store_true",

@@ -94,6 +94,7 @@ RESTORED = (
     "seed",
     "synthetic",
     "teacher_weights",
+    "teacher_weights_prefix",
     "pretrained",
     "num_vis",
 )
