@@ -13,6 +13,7 @@ import io
 import json
 import math
 import os
+import re
 import shutil
 import socket
 import sys
@@ -114,6 +115,33 @@ def test_synthetic_writes_once_and_says_what_it_picked(mono_run: dict) -> None:
     first = json.loads((mono_run["out"] / "metrics.json").read_text())
     second = json.loads((mono_run["base"] / "mono_again" / "metrics.json").read_text())
     assert first == second
+
+
+def test_the_alignment_terms_are_shown_against_the_depth_loss(mono_run: dict) -> None:
+    """The first logged step prints every term's size and the alignment's share; every train row logs the share."""
+    lines = [line for line in mono_run["stdout"].splitlines() if line.startswith("step ") and "alignment" in line]
+    assert len(lines) == 1 and re.search(r"depth \S+ \| alignment \S+ \(\S+ % of the loss\): map \S+ x 0.5", lines[0])
+    rows = [json.loads(line) for line in (mono_run["out"] / "log.jsonl").read_text().splitlines()]
+    train = [r for r in rows if r["type"] == "train"]
+    assert train and all(0 < r["align_share"] < 1 for r in train)
+    for r in train:
+        assert r["align_share"] == pytest.approx(r["distill_loss"] / (r["depth_loss"] + r["distill_loss"]))
+
+
+def test_random_init_warning_names_exactly_what_is_random() -> None:
+    def ns(**kw) -> argparse.Namespace:
+        return argparse.Namespace(
+            **{"weights": None, "teacher_weights": None, "pretrained": False, "no_distill": False, **kw}
+        )
+
+    assert "the thermal encoder and the RGB teacher start" in training.random_init_warning(ns())
+    student_only = training.random_init_warning(ns(teacher_weights=Path("t.pt")))  # the issue's case
+    assert "the thermal encoder starts" in student_only and "teacher is loaded" in student_only
+    assert "random targets" not in student_only and "--teacher-weights" not in student_only
+    assert "the RGB teacher starts" in training.random_init_warning(ns(weights=Path("s.pt")))
+    assert training.random_init_warning(ns(weights=Path("s.pt"), teacher_weights=Path("t.pt"))) is None
+    assert training.random_init_warning(ns(weights=Path("s.pt"), no_distill=True)) is None
+    assert training.random_init_warning(ns(pretrained=True)) is None
 
 
 def test_mono_outputs_and_table(mono_run: dict) -> None:

@@ -14,6 +14,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from rgbhs.config import alignment_lambdas
 from rgbhs.models.config import MSCRFConfig, build_encoder
 from rgbhs.models.losses import mono_stereo_loss, silog_loss
 from rgbhs.models.mscrf import build_mscrf
@@ -88,9 +89,7 @@ def build_supervision(args: argparse.Namespace, teacher: nn.Module, student: nn.
             teacher,
             student.encoder,
             layers=args.align_layers,
-            lambda_map=0.0 if args.no_map else args.lambda_map,
-            lambda_cos=0.0 if args.no_latent else args.lambda_cos,
-            lambda_kl=0.0 if args.no_latent else args.lambda_kl,
+            **{f"lambda_{k}": v for k, v in alignment_lambdas(args).items()},
             temperature=args.temperature,
             verification=None if args.verification == "none" else args.verification,
         )

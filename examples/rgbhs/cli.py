@@ -18,6 +18,7 @@ from rgbhs.config import (
     RESTORED,
     SYNTHETIC_CONFIG,
     VERIFICATION_CHOICES,
+    alignment_lambdas,
     apply_config,
     read_config_file,
 )
@@ -326,11 +327,7 @@ def _validate(a: argparse.Namespace) -> None:
             not (a.no_map and a.no_latent),
             "--no-map together with --no-latent leaves no alignment term: use --no-distill for the baseline",
         )
-        weights = (
-            0.0 if a.no_map else a.lambda_map,
-            0.0 if a.no_latent else a.lambda_cos,
-            0.0 if a.no_latent else a.lambda_kl,
-        )
+        weights = tuple(alignment_lambdas(a).values())
         need(
             any(w > 0 for w in weights),
             f"--lambda-map {weights[0]}, --lambda-cos {weights[1]} and --lambda-kl {weights[2]} leave no alignment "

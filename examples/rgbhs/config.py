@@ -130,6 +130,15 @@ PLAIN_DEFAULTS: dict[str, Any] = {
 }
 
 
+def alignment_lambdas(args: argparse.Namespace) -> dict[str, float]:
+    """The weights of the three alignment terms after --no-map / --no-latent: ``{"map", "cos", "kl"}``."""
+    return {
+        "map": 0.0 if args.no_map else args.lambda_map,
+        "cos": 0.0 if args.no_latent else args.lambda_cos,
+        "kl": 0.0 if args.no_latent else args.lambda_kl,
+    }
+
+
 # ======================================================================================================================
 # --config files
 # ======================================================================================================================

@@ -79,3 +79,41 @@ def progress(iterable: Iterable, rt: Runtime, desc: str, total: int | None = Non
     except ImportError:
         return iterable
     return tqdm(iterable, desc=desc, total=total, disable=not rt.main, leave=False, dynamic_ncols=True, mininterval=1)
+
+
+# Below this share of the loss the alignment's gradient is easily lost next to the task loss's (docs/usage.md).
+SMALL_ALIGNMENT_SHARE = 1e-3
+
+
+def alignment_share(values: Mapping[str, float]) -> float | None:
+    """The alignment's part of the step's loss, ``|align| / (|depth| + |align|)``; None without a teacher."""
+    if "distill_loss" not in values:
+        return None
+    total = abs(values["depth_loss"]) + abs(values["distill_loss"])
+    return abs(values["distill_loss"]) / total if total > 0 else 0.0
+
+
+def loss_terms(values: Mapping[str, float], lambdas: Mapping[str, float]) -> str:
+    """One line with every term's magnitude: the depth loss, the alignment and its share, and each alignment term
+    with its lambda (the terms are averages over layers and samples, before their lambda).
+
+    Example:
+        >>> v = dict(depth_loss=2.0, distill_loss=2e-4, map_loss=2e-4, cos_loss=1e-4, kl_loss=1e-5)
+        >>> loss_terms(v, dict(map=0.5, cos=1.0, kl=0.1))
+        'depth 2 | alignment 0.0002 (0.01 % of the loss): map 0.0002 x 0.5, cos 0.0001 x 1, kl 1e-05 x 0.1'
+    """
+    text = f"depth {values['depth_loss']:.4g}"
+    share = alignment_share(values)
+    if share is None:
+        return text
+    terms = ", ".join(f"{k} {values[f'{k}_loss']:.4g} x {lambdas[k]:g}" for k in ("map", "cos", "kl") if lambdas[k] > 0)
+    return f"{text} | alignment {values['distill_loss']:.4g} ({100 * share:.3g} % of the loss): {terms}"
+
+
+def progress_fields(values: Mapping[str, float]) -> dict[str, str]:
+    """What the progress bar shows: the loss, and with a teacher the depth and alignment terms and the share."""
+    fields = {"loss": f"{values['loss']:.3f}"}
+    share = alignment_share(values)
+    if share is not None:
+        fields.update(depth=f"{values['depth_loss']:.3g}", align=f"{values['distill_loss']:.2e}", share=f"{share:.1e}")
+    return fields

@@ -25,29 +25,38 @@ from rgbhs.checkpoint import (
     student_checkpoint,
 )
 from rgbhs.cli import build_parser
-from rgbhs.config import write_resolved_config
+from rgbhs.config import alignment_lambdas, write_resolved_config
 from rgbhs.data.loader import device_batch, make_dataset, make_loader
 from rgbhs.evaluate import check_finite_metrics, check_has_ground_truth, evaluate, evaluate_tests
-from rgbhs.log import Logger, progress
+from rgbhs.log import SMALL_ALIGNMENT_SHARE, Logger, alignment_share, loss_terms, progress, progress_fields
 from rgbhs.models.config import MSCRFConfig
 from rgbhs.models.mscrf import build_mscrf
 from rgbhs.runtime import Runtime, rng_state, set_rng_state
 from rgbhs.tables import report_results
 
 
-def _random_init_warning(args: argparse.Namespace, rt: Runtime) -> None:
-    random_parts = []
-    if args.weights is None and not args.pretrained:
-        random_parts.append("the thermal encoder")
-    if not args.no_distill and args.teacher_weights is None and not args.pretrained:
-        random_parts.append("the RGB teacher")
-    if random_parts:
-        verb = "start" if len(random_parts) > 1 else "starts"
-        rt.print(
-            f"WARNING: {' and '.join(random_parts)} {verb} from random weights (no --weights, --teacher-weights "
-            "or --pretrained). The paper's results need DINOv3 weights: a random teacher gives random targets. "
+def random_init_warning(args: argparse.Namespace) -> str | None:
+    """The warning for the encoders that start from random weights, naming exactly those (None when neither)."""
+    student_random = args.weights is None and not args.pretrained
+    teacher_random = not args.no_distill and args.teacher_weights is None and not args.pretrained
+    if student_random and teacher_random:
+        return (
+            "WARNING: the thermal encoder and the RGB teacher start from random weights (no --weights, "
+            "--teacher-weights or --pretrained). The paper's results need DINOv3 weights: a random teacher gives "
+            "random targets. Running anyway."
+        )
+    if teacher_random:
+        return (
+            "WARNING: the RGB teacher starts from random weights (no --teacher-weights or --pretrained): its "
+            "features are random targets for the alignment. The paper's teacher is DINOv3. Running anyway."
+        )
+    if student_random:
+        where = "" if args.no_distill else " (the teacher is loaded; the paper starts the student from the same DINOv3)"
+        return (
+            f"WARNING: the thermal encoder starts from random weights (no --weights or --pretrained){where}. "
             "Running anyway."
         )
+    return None
 
 
 def _check_finite_weights(net: nn.Module, step: int, epoch: int) -> None:
@@ -94,7 +103,9 @@ def train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None,
     stereo = args.mode == "stereo"
     distill = not args.no_distill
     if ckpt is None:
-        _random_init_warning(args, rt)
+        warning = random_init_warning(args)
+        if warning:
+            rt.print(warning)
     if rt.main:
         write_resolved_config(args, build_parser(), output_dir / "config.yaml")
 
@@ -191,6 +202,8 @@ def train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None,
             "settings": settings_of(args),
         }
 
+    told_terms = False
+    lambdas = alignment_lambdas(args)
     try:
         for epoch in range(start_epoch, args.epochs):
             net.train()
@@ -221,9 +234,21 @@ def train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None,
                     values = rt.mean({k: float(v.detach()) for k, v in losses.items()})
                     if not math.isfinite(values["loss"]):
                         raise FloatingPointError(f"the training loss is {values['loss']} at step {step}")
+                    share = alignment_share(values)
+                    if share is not None:
+                        values["align_share"] = share
                     logger.log("train", step, {**values, "lr": lr}, epoch=epoch)
                     if hasattr(bar, "set_postfix"):
-                        bar.set_postfix(loss=f"{values['loss']:.3f}")
+                        bar.set_postfix(progress_fields(values))
+                    if not told_terms:  # once a run: how large each term is, so that the lambdas can be set
+                        told_terms = True
+                        rt.print(f"step {step}: {loss_terms(values, lambdas)}")
+                        if share is not None and share < SMALL_ALIGNMENT_SHARE:
+                            rt.print(
+                                f"WARNING: the alignment is {100 * share:.2g} % of the loss: next to the depth loss "
+                                "its gradient may do little; raise --lambda-map/--lambda-cos/--lambda-kl (see "
+                                "docs/usage.md, the lambdas against another task loss)"
+                            )
             scheduler.step()
             _check_finite_weights(net, step, epoch)
             epoch_sum, epoch_count = rt.sum(seen_depth.tolist())  # the mean-depth baseline sees every rank's data
