@@ -136,3 +136,11 @@ def test_profile_reports_onnx_next_to_eager(tmp_path: Path, one_thread):
         train_ms2.main([*flags, "--output-dir", str(tmp_path / "b"), "--no-onnx"])
     assert "ONNX         skipped (--no-onnx)" in buffer.getvalue()
     assert "onnx_cpu_ms_per_image" not in json.loads((tmp_path / "b" / "profile.json").read_text())
+
+
+def test_output_with_a_format_suffix_is_not_doubled() -> None:
+    """``--output x.onnx`` wrote ``x.onnx.onnx``; a suffix that is no export format stays part of the stem."""
+    assert export_cli.output_stem("out/x.onnx", "run/student.pt") == Path("out/x")
+    assert export_cli.output_stem("out/x.pt2", "run/student.pt") == Path("out/x")
+    assert export_cli.output_stem("out/model.v2", "run/student.pt") == Path("out/model.v2")
+    assert export_cli.output_stem(None, "run/best.pt") == Path("run/best")

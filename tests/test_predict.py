@@ -168,7 +168,16 @@ def test_bad_inputs_name_the_path_and_leave_nothing(mono_ckpt: Path, tmp_path: P
     argv = ["--checkpoint", str(mono_ckpt), "--output", str(out), "--batch-size", "1"]
     with pytest.raises(ValueError, match="b_broken.png"):
         run([*argv, "--input", str(frames)])
-    assert not list(out.iterdir())  # a_good.png was predicted first, and its outputs were not kept
+    assert not list(out.iterdir())  # nothing written
+    calls = []
+    real = predict.predict_batch
+    predict.predict_batch = lambda *a, **k: calls.append(1) or real(*a, **k)
+    try:
+        with pytest.raises(ValueError, match="b_broken.png"):
+            run([*argv, "--input", str(frames)])
+    finally:
+        predict.predict_batch = real
+    assert calls == []  # every input is read before the model runs (a_good.png first in the order)
     with pytest.raises(FileNotFoundError, match="nowhere.png"):
         run([*argv, "--input", str(tmp_path / "nowhere.png")])
     (frames / "b_broken.png").unlink()
@@ -176,6 +185,20 @@ def test_bad_inputs_name_the_path_and_leave_nothing(mono_ckpt: Path, tmp_path: P
         run([*argv, "--input", str(frames), "--baseline", "0.3", "--fx", "100"])
     with pytest.raises(FileNotFoundError, match="no ground truth for .*a_good.png"):
         run([*argv, "--input", str(frames), "--gt", str(tmp_path)])
+
+
+def test_other_aspect_ratios_are_predicted_with_a_warning(mono_ckpt: Path, tmp_path: Path, one_thread):
+    """A 4:3 frame (a FLIR Boson, say) is resized to the network's 2:1 with a warning that says so, once per size."""
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for name in ("a", "b"):
+        Image.fromarray(np.full((48, 64), 4000, dtype=np.uint16)).save(frames / f"{name}.png")
+    Image.fromarray(np.full((64, 128), 4000, dtype=np.uint16)).save(frames / "c_native.png")  # the network's 2:1
+    stdout = run(["--checkpoint", str(mono_ckpt), "--output", str(tmp_path / "out"), "--input", str(frames)])
+    warnings = [line for line in stdout.splitlines() if line.startswith("WARNING:")]
+    assert len(warnings) == 1 and "2 image(s) of 48x64 (width/height 1.33)" in warnings[0]
+    assert "network's 32x64 (2.00)" in warnings[0]
+    assert np.load(tmp_path / "out" / "a_depth.npy").shape == (48, 64)  # the depth is at the input size
 
 
 def _stereo_folders(tree: Path, tmp_path: Path) -> tuple[Path, Path, Path, Path]:

@@ -24,6 +24,22 @@ from rgbhs.export import (
 from rgbhs.onnx_check import parity
 from rgbhs.predict import load_student, network_size
 
+OUTPUT_SUFFIXES = (".onnx", ".pt2")
+
+
+def output_stem(output: str | Path | None, checkpoint: str | Path) -> Path:
+    """The stem of the files written: ``--output`` with a ``.onnx``/``.pt2`` suffix dropped (``--output x.onnx``
+    writes ``x.onnx``, not ``x.onnx.onnx``), else the checkpoint's path without its suffix.
+
+    Example:
+        >>> output_stem("out/model.onnx", "run/student.pt"), output_stem(None, "run/student.pt")
+        (PosixPath('out/model'), PosixPath('run/student'))
+    """
+    if output is None:
+        return Path(checkpoint).with_suffix("")
+    output = Path(output)
+    return output.with_suffix("") if output.suffix in OUTPUT_SUFFIXES else output
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -31,7 +47,12 @@ def build_parser() -> argparse.ArgumentParser:
         description="Export student.pt (train_ms2.py) to ONNX and torch.export, and check parity with eager PyTorch.",
     )
     p.add_argument("--checkpoint", type=Path, required=True, help="student.pt (or best.pt / last.pt)")
-    p.add_argument("--output", type=Path, default=None, help="output stem: STEM.onnx, STEM.pt2 [beside the checkpoint]")
+    p.add_argument(
+        "--output",
+        type=Path,
+        default=None,
+        help="output stem: STEM.onnx, STEM.pt2 (a .onnx or .pt2 suffix is dropped) [beside the checkpoint]",
+    )
     p.add_argument("--format", nargs="+", choices=FORMATS, default=list(FORMATS), help="what to write [both]")
     p.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset [{DEFAULT_OPSET}]")
     p.add_argument("--batch", type=int, default=2, help="batch of the example and parity inputs [2]")
@@ -64,7 +85,7 @@ def run(args: argparse.Namespace) -> tuple[int, dict[str, Any]]:
     size = network_size(model, ckpt)
     wrapper = wrap_for_export(model)
     inputs = example_inputs(wrapper, size, args.batch)
-    stem = Path(args.output) if args.output is not None else Path(args.checkpoint).with_suffix("")
+    stem = output_stem(args.output, args.checkpoint)
     kind = "stereo" if wrapper.stereo else "mono"
     print(f"exporting {args.checkpoint} ({kind}, {model.config.encoder}, {size[0]}x{size[1]}, dynamic batch)")
 

@@ -51,6 +51,8 @@ from rgbhs.models.mscrf import build_mscrf
 from rgbhs.predict_io import (
     SAVE_CHOICES,
     Item,
+    aspect_warnings,
+    check_inputs,
     collect_inputs,
     find_gt,
     output_names,
@@ -212,6 +214,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     clashes = [output / f for it in items for f in output_names(it, args.save) if (output / f).is_dir()]
     if clashes:
         raise ValueError(f"an output path is an existing folder: {clashes[0]}")
+    for warning in aspect_warnings(check_inputs(items, args.input_bits, args.save), size):
+        print(warning, flush=True)
 
     start = time.perf_counter()
     model_seconds = 0.0

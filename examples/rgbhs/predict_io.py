@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import glob
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -200,6 +200,44 @@ def read_item(item: Item, input_bits: int) -> tuple[np.ndarray, np.ndarray | Non
         if right.shape != left.shape:
             raise ValueError(f"stereo pair of different sizes: {item.left} is {left.shape}, {item.right} {right.shape}")
     return left, right
+
+
+def check_inputs(items: Sequence[Item], input_bits: int, save: Sequence[str]) -> dict[tuple[int, int], int]:
+    """Read every input, pair and ground truth once before the model runs (an unreadable or mismatched file is an
+    error naming it, before any output exists); returns how many images there are of each ``(H, W)``."""
+    sizes: dict[tuple[int, int], int] = {}
+    for item in items:
+        left, _ = read_item(item, input_bits)
+        if item.gt is not None and "vis" in save:
+            gt = read_depth(item.gt)
+            if gt.shape != left.shape:
+                raise ValueError(f"ground truth {item.gt} is {gt.shape}, the input {item.left} {left.shape}")
+        key = (int(left.shape[0]), int(left.shape[1]))
+        sizes[key] = sizes.get(key, 0) + 1
+    return sizes
+
+
+def aspect_warnings(sizes: Mapping[tuple[int, int], int], network: Sequence[int], tolerance: float = 0.05) -> list[str]:
+    """A warning for each input size whose aspect ratio differs from the network's by more than ``tolerance``: the
+    image is resized to the network size without keeping its aspect ratio (the model saw MS^2's frames only).
+
+    Example:
+        >>> aspect_warnings({(480, 640): 3, (512, 1280): 1}, (256, 640))[0][:56]
+        'WARNING: 3 image(s) of 480x640 (width/height 1.33) are r'
+    """
+    net_h, net_w = int(network[0]), int(network[1])
+    net_aspect = net_w / net_h
+    out = []
+    for (h, w), count in sorted(sizes.items()):
+        aspect = w / h
+        if abs(aspect / net_aspect - 1) > tolerance:
+            out.append(
+                f"WARNING: {count} image(s) of {h}x{w} (width/height {aspect:.2f}) are resized to the network's "
+                f"{net_h}x{net_w} ({net_aspect:.2f}) without keeping the aspect ratio, so the scene looks stretched "
+                "to a model trained on MS^2 frames and the depth is less reliable; crop or pad them to "
+                f"{net_aspect:.2f}:1 first for the model's own geometry (the depth is resized back to {h}x{w})"
+            )
+    return out
 
 
 def write_outputs(staging: Path, item: Item, raw: np.ndarray, depth: np.ndarray, save: Sequence[str]) -> list[str]:
