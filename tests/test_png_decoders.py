@@ -116,6 +116,10 @@ def _variants() -> list[tuple[str, str, bytes]]:
     variants.append(("rgb pillow optimize", "rgb", _pillow_png(rgb, optimize=True)))
     for level in (0, 3, 9):
         variants.append((f"rgb opencv level {level}", "rgb", _opencv_png(rgb[..., ::-1], level)))
+    keyed = rgb[:37, :53].copy()
+    keyed[::5, ::3] = (10, 20, 30)  # the colour of the tRNS key: transparent in a viewer, a colour to the reader
+    variants.append(("rgb tRNS key pillow", "rgb", _pillow_png(keyed, transparency=(10, 20, 30))))
+    variants.append(("grey16 tRNS key pillow", "thermal", _pillow_png(full16, transparency=int(full16[0, 0]))))
     variants.append(("rgba pillow", "rgb", _pillow_png(rgba)))
     variants.append(("rgba opencv", "rgb", _opencv_png(rgba[..., [2, 1, 0, 3]], 3)))
     return variants
@@ -129,9 +133,10 @@ def test_wuffs_and_opencv_decode_the_same_array(tmp_path: Path, name: str, kind:
     wuffs, opencv = (png.read_png(path, kind, decoder=d) for d in ("wuffs", "opencv"))
     assert wuffs.dtype == opencv.dtype and wuffs.shape == opencv.shape
     np.testing.assert_array_equal(wuffs, opencv)
-    if name.startswith("rgba"):  # the alpha channel is dropped, not composited over a background
-        source = np.asarray(Image.open(io.BytesIO(data)))
-        np.testing.assert_array_equal(wuffs, source[..., :3])
+    if name.startswith("rgba") or "tRNS" in name:  # alpha (or the key) is ignored: neither composited nor blanked
+        assert "tRNS" not in name or b"tRNS" in data  # the encoder really wrote the key
+        source = np.asarray(Image.open(io.BytesIO(data)).convert("RGBA" if kind == "rgb" else "I;16"))
+        np.testing.assert_array_equal(wuffs, source[..., :3] if kind == "rgb" else source)
 
 
 @pytest.mark.parametrize("decoder", ["opencv", pytest.param("wuffs", marks=needs_wuffs)])
@@ -203,3 +208,11 @@ def test_a_damaged_png_is_an_error_naming_the_file(tmp_path: Path, decoder: str,
     path.write_bytes(_damaged(_opencv_png(image.astype(np.uint16), 6), where))
     with pytest.raises(ValueError, match=re.escape(f"cannot read PNG {path}")):
         png.read_png(path, "thermal", decoder=decoder)
+
+
+def test_the_transparency_key_is_found_before_the_image_data() -> None:
+    """What routes an RGB file with a tRNS key to OpenCV (wuffs blanks the keyed pixels): runs without pywuffs too."""
+    rgb = np.zeros((4, 6, 3), dtype=np.uint8)
+    assert png._has_chunk_before_data(_pillow_png(rgb, transparency=(0, 0, 0)), b"tRNS")
+    assert not png._has_chunk_before_data(_pillow_png(rgb), b"tRNS")
+    assert not png._has_chunk_before_data(_pillow_png(rgb)[:40], b"tRNS")  # cut short: no chunk, no error

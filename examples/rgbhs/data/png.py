@@ -101,13 +101,30 @@ def _wuffs_decode(data: bytes, color_type: int) -> tuple[np.ndarray | None, str]
     return pixels, ""
 
 
+def _has_chunk_before_data(data: bytes, name: bytes) -> bool:
+    """Whether the PNG ``data`` has a ``name`` chunk before its first IDAT (ancillary chunks such as tRNS must)."""
+    position = 8
+    while position + 8 <= len(data):
+        length = int.from_bytes(data[position : position + 4], "big")
+        kind = data[position + 4 : position + 8]
+        if kind == name:
+            return True
+        if kind == b"IDAT":
+            return False
+        position += 12 + length  # length, type, data, CRC
+    return False
+
+
 def _decode_bytes(data: bytes, color_type: int, decoder: str) -> tuple[np.ndarray | None, str]:
     """``(array, "")`` of a PNG's bytes whose header was checked, or ``(None, why)``: by wuffs, or by OpenCV for
-    ``decoder="opencv"`` and for a file wuffs refuses (it does not take every valid PNG: interlaced 16-bit grey).
+    ``decoder="opencv"``, for a file wuffs refuses (it does not take every valid PNG: interlaced 16-bit grey), and for
+    an RGB file with a tRNS transparency key (wuffs blanks the keyed pixels).
     RGB (colour types 2 and 6) in R, G, B order, ``(H, W, 3)`` from OpenCV (alpha dropped by libpng) or ``(H, W, 4)``
     from wuffs (a fourth channel, alpha or 255, to be ignored)."""
     wuffs_error = ""
-    if decoder == "wuffs":
+    # An RGB file with a transparency key (tRNS) comes out of wuffs as transparent black where the key matches; its
+    # colours are what the reader needs (alpha is ignored), and OpenCV gives them.
+    if decoder == "wuffs" and not (color_type == 2 and _has_chunk_before_data(data, b"tRNS")):
         array, wuffs_error = _wuffs_decode(data, color_type)
         if array is not None:
             return array, ""
