@@ -64,14 +64,18 @@ def build_student(args: argparse.Namespace) -> nn.Module:
     return model
 
 
+def teacher_kwargs(args: argparse.Namespace, student_config: MSCRFConfig) -> dict[str, Any]:
+    """The teacher's ``timm.create_model`` arguments: --teacher-kwargs, else the student's when it is the same model."""
+    if args.teacher_kwargs is not None:
+        return dict(args.teacher_kwargs)
+    if args.teacher_backbone == student_config.encoder:
+        return dict(student_config.encoder_kwargs)
+    return {}
+
+
 def build_teacher(args: argparse.Namespace, student_config: MSCRFConfig) -> nn.Module:
     """The frozen RGB encoder: same family and input size; the student's encoder kwargs when it is the same model."""
-    if args.teacher_kwargs is not None:
-        kwargs = dict(args.teacher_kwargs)
-    elif args.teacher_backbone == student_config.encoder:
-        kwargs = dict(student_config.encoder_kwargs)
-    else:
-        kwargs = {}
+    kwargs = teacher_kwargs(args, student_config)
     teacher = build_encoder(
         args.teacher_backbone,
         img_size=tuple(args.img_size),
@@ -153,13 +157,7 @@ def check_backbones(args: argparse.Namespace) -> None:
         raise ValueError(f"--backbone {args.backbone} / --preset {args.preset}: {error}") from error
     checks = [("--backbone", "--encoder-kwargs", config.encoder, dict(config.encoder_kwargs))]
     if not args.no_distill:
-        if args.teacher_kwargs is not None:
-            kwargs = dict(args.teacher_kwargs)
-        elif args.teacher_backbone == config.encoder:
-            kwargs = dict(config.encoder_kwargs)
-        else:
-            kwargs = {}
-        checks.append(("--teacher-backbone", "--teacher-kwargs", args.teacher_backbone, kwargs))
+        checks.append(("--teacher-backbone", "--teacher-kwargs", args.teacher_backbone, teacher_kwargs(args, config)))
     import timm
 
     for flag, kwargs_flag, name, kwargs in checks:
