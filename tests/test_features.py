@@ -563,3 +563,106 @@ def test_explicit_4d_blocks_in_either_layout(nhwc):
         assert torch.equal(got, out.permute(0, 3, 1, 2) if nhwc else out)
     with pytest.raises(ValueError, match="layout must be"):
         FeatureTap(model, blocks="stages", layout="CHW")
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# token stages of other code (issue 17): grids and widths of their own, no feature_info; explicit outputs
+# ---------------------------------------------------------------------------------------------------------------------
+class _TokenStage(nn.Module):
+    """tokens (B, H*W, C) on an H x W grid -> (tokens, H, W, merged, H/2, W/2) (``grid=True``) or the tokens and
+    the merged tokens only; merging: 2 x 2 neighbours concatenated, then a linear layer to twice the width."""
+
+    def __init__(self, dim: int, grid: bool) -> None:
+        super().__init__()
+        self.mix, self.merge, self.grid = nn.Linear(dim, dim), nn.Linear(4 * dim, 2 * dim), grid
+
+    def forward(self, x: Tensor, height: int, width: int):
+        x = x + self.mix(x)
+        quads = x.view(x.shape[0], height, width, -1)
+        merged = self.merge(torch.cat([quads[:, i::2, j::2] for i in (0, 1) for j in (0, 1)], -1).flatten(1, 2))
+        return (x, height, width, merged, height // 2, width // 2) if self.grid else (x, merged)
+
+
+class _TokenStages(nn.Module):
+    def __init__(self, grid: bool, dim: int = 4) -> None:
+        super().__init__()
+        self.patch_embed = nn.Conv2d(3, dim, 2, stride=2)
+        self.patch_embed.patch_size = 2
+        self.layers = nn.ModuleList(_TokenStage(dim * 2**i, grid) for i in range(3))
+        self.num_features = [dim, 2 * dim, 4 * dim]
+
+    def forward(self, x: Tensor) -> list[Tensor]:
+        x = self.patch_embed(x)
+        height, width = x.shape[-2:]
+        x, maps = x.flatten(2).transpose(1, 2), []
+        for layer in self.layers:
+            out = layer(x, height, width)
+            tokens, x = out[0], out[3] if layer.grid else out[1]
+            maps.append(tokens.transpose(1, 2).reshape(x.shape[0], -1, height, width))
+            height, width = height // 2, width // 2
+        return maps
+
+
+@pytest.mark.parametrize("grid", [True, False], ids=["grid in the output", "tokens only"])
+def test_token_stages_with_halving_grids_and_doubling_widths(grid):
+    model = _TokenStages(grid)
+    with FeatureTap(model) as tap:
+        assert tap.kind == "hierarchical" and tap.widths == (4, 8, 16) and tap.width_sources == ("num_features",) * 3
+        own = model(torch.randn(2, 3, 32, 48))
+        maps = tap.pop()
+    assert [tuple(m.shape) for m in maps] == [(2, 4, 16, 24), (2, 8, 8, 12), (2, 16, 4, 6)]
+    for got, ref in zip(maps, own, strict=True):
+        assert torch.equal(got, ref)
+    # explicit blocks of the same model: the same
+    with FeatureTap(model, blocks="layers") as tap:
+        model(torch.randn(1, 3, 32, 48))
+        assert [tuple(m.shape[-2:]) for m in tap.pop()] == [(16, 24), (8, 12), (4, 6)]
+    # given strides are used as they are, and a wrong one is an error naming the option
+    with FeatureTap(model, strides=[2, 4, 16]) as tap:
+        model(torch.randn(1, 3, 32, 48))
+        if grid:
+            assert len(tap.pop()) == 3  # the stage's own grid wins
+        else:
+            with pytest.raises(ValueError, match=r"block 2 output 24 tokens.*stride 16x16.*pass .*strides="):
+                tap.pop()
+    with pytest.raises(ValueError, match="strides must be an int, or one int or"):
+        FeatureTap(model, strides=[2, 4])
+
+
+def test_maps_from_outputs_extracted_by_hand():
+    vit = timm_dinov3(depth=2)
+    tap = FeatureTap(vit, [1, 0])
+    tap.remove()  # no hooks needed
+    x = torch.randn(2, 3, 32, 48)
+    with torch.no_grad():
+        own = vit.forward_intermediates(x, indices=[0, 1], norm=False, intermediates_only=True)
+        tokens = vit.forward_intermediates(x, indices=[0, 1], norm=False, output_fmt="NLC", intermediates_only=True)
+        with_prefix = vit.forward_intermediates(
+            x, indices=[0, 1], norm=False, output_fmt="NLC", return_prefix_tokens=True, intermediates_only=True
+        )
+    full = [torch.cat([prefix, patches], 1) for patches, prefix in with_prefix]  # (B, 5 + H*W, C)
+    for outputs in ([own[1], own[0]], [tokens[1], tokens[0]], [full[1], full[0]]):
+        got = tap.maps_from(outputs, image_size=(32, 48))
+        assert torch.equal(got[0], own[1]) and torch.equal(got[1], own[0])
+    with pytest.raises(ValueError, match="image_size was not given"):
+        tap.maps_from([tokens[1], tokens[0]])
+    with pytest.raises(ValueError, match=r"expected 2 outputs, one per entry of layers \[1, 0\]"):
+        tap.maps_from([own[0]])
+
+
+def test_checkpoint_recompute_that_stops_early_keeps_the_capture():
+    """Non-reentrant checkpointing stops its recomputation once backward has what it needs: the always_call hooks
+    then see output=None. Before, that was taken for a forward that raised, and the capture was deleted."""
+    model = timm_dinov3(depth=2).train()
+    model.set_grad_checkpointing(True)
+    tap = FeatureTap(model, grad_only=True)
+    x = torch.randn(2, 3, 16, 32)
+    features = model.forward_features(x)
+    features.sum().backward(retain_graph=True)  # a backward before pop(), early stop on (torch's default)
+    assert tap.pending == 1
+    maps = tap.pop()
+    with torch.no_grad():
+        own = model.forward_intermediates(x, indices=[0, 1], norm=False, intermediates_only=True)
+    for got, ref in zip(maps, own, strict=True):
+        torch.testing.assert_close(got, ref, rtol=1e-6, atol=1e-6)
+    tap.remove()

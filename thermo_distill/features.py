@@ -174,7 +174,21 @@ def _hf_config(model: nn.Module) -> Any | None:
     return config if isinstance(getattr(config, "num_hidden_layers", None), int) else None
 
 
-def _find_blocks(model: nn.Module, blocks: Any) -> tuple[list[nn.Module], str]:
+def _hint(name: str, options_name: str | None) -> str:
+    """How an error message names the option ``name``: ``blocks=`` for a :class:`FeatureTap` built directly,
+    ``student_options={"blocks": ...}`` when :class:`~thermo_distill.HierarchicalSupervision` built it (it takes the
+    tap's options in that dict), so that every hint names an argument the caller can write."""
+    return f"{name}=" if options_name is None else f'{options_name}={{"{name}": ...}}'
+
+
+# Attributes that hierarchical encoders from other code use for their per-stage widths (a list, one per stage):
+# Swin-Transformer-Object-Detection / MSCRF `num_features`, PVT / SegFormer `embed_dims`, ConvNeXt `dims`.
+_STAGE_WIDTH_LISTS = ("num_features", "embed_dims", "dims", "hidden_sizes", "out_channels", "channels")
+# Attributes of one stage module that give its output width (timm stages: `out_dim`; conv stages: `out_channels`).
+_STAGE_WIDTH_ATTRS = ("out_dim", "out_channels", "dim", "embed_dim", "num_features")
+
+
+def _find_blocks(model: nn.Module, blocks: Any, options_name: str | None = None) -> tuple[list[nn.Module], str]:
     """The encoder's blocks in execution order and the name of the rule that found them."""
     if blocks is not None:
         if isinstance(blocks, str):
@@ -199,7 +213,7 @@ def _find_blocks(model: nn.Module, blocks: Any) -> tuple[list[nn.Module], str]:
                 return list(module), "huggingface"
         raise ValueError(
             f"{type(model).__name__} has config.num_hidden_layers = {depth} but no nn.ModuleList of that length; "
-            "pass blocks= (the list of transformer layers)"
+            f"pass {_hint('blocks', options_name)} (the list of transformer layers)"
         )
     container = getattr(model, "blocks", None)
     if isinstance(container, (nn.ModuleList, nn.Sequential)) and len(container) > 0:
@@ -209,13 +223,15 @@ def _find_blocks(model: nn.Module, blocks: Any) -> tuple[list[nn.Module], str]:
             else ("timm" if hasattr(model, "num_prefix_tokens") else "blocks")
         )
         return list(container), kind
-    stages = getattr(model, "layers", None)  # timm hierarchical models (Swin, ...): one map per stage
-    if isinstance(stages, (nn.ModuleList, nn.Sequential)) and len(stages) > 0 and hasattr(model, "feature_info"):
-        return list(stages), "hierarchical"
+    for name in ("layers", "stages"):  # hierarchical encoders (timm Swin, MSCRF's Swin, ConvNeXt): one map a stage
+        stages = getattr(model, name, None)
+        if isinstance(stages, (nn.ModuleList, nn.Sequential)) and len(stages) > 0:
+            return list(stages), "hierarchical"
     raise ValueError(
-        f"cannot find the blocks of {type(model).__name__}: expected a timm/dinov3 ViT (a `blocks` ModuleList) or a "
-        "Hugging Face model (a ModuleList of config.num_hidden_layers layers); pass blocks= (a ModuleList, a list "
-        "of modules, or a submodule path such as 'encoder.layers')"
+        f"cannot find the blocks of {type(model).__name__}: expected a timm/dinov3 ViT (a `blocks` ModuleList), a "
+        "Hugging Face model (a ModuleList of config.num_hidden_layers layers) or a hierarchical encoder (a `layers` "
+        f"or `stages` ModuleList); pass {_hint('blocks', options_name)} (a ModuleList, a list of modules, or a "
+        "submodule path such as 'encoder.layers')"
     )
 
 
@@ -255,22 +271,45 @@ def _find_width(model: nn.Module) -> int | None:
     return None
 
 
-def _find_block_widths(model: nn.Module, blocks: Sequence[nn.Module]) -> list[int | None]:
-    """Channels of each block's output from timm's ``feature_info`` (hierarchical models: one width per stage)."""
-    widths: list[int | None] = [None] * len(blocks)
+def _positive_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value > 0
+
+
+def _find_block_widths(model: nn.Module, blocks: Sequence[nn.Module], stages: bool) -> list[tuple[int, str] | None]:
+    """Output channels of each block and where they were read, for encoders whose blocks differ in width.
+
+    In order: timm's ``feature_info``; a per-stage list on the model (``num_features``, ``embed_dims``, ``dims``,
+    ``config.hidden_sizes``..., as long as there are blocks); for stages (``stages=True``), a width attribute of the
+    stage module (``out_dim``, ``out_channels``, ``dim``...). ``None`` where nothing says. What the blocks really
+    output is compared with these at every :meth:`FeatureTap.pop`, so a wrong guess is an error, never wrong maps.
+    """
+    widths: list[tuple[int, str] | None] = [None] * len(blocks)
     info = getattr(model, "feature_info", None)
-    if not isinstance(info, (list, tuple)):
+    if isinstance(info, (list, tuple)):
+        index = {id(b): i for i, b in enumerate(blocks)}
+        for entry in info:
+            if not isinstance(entry, dict) or not _positive_int(entry.get("num_chs")):
+                continue
+            try:
+                module = model.get_submodule(str(entry.get("module", "")))
+            except AttributeError:
+                continue
+            if id(module) in index:
+                widths[index[id(module)]] = (entry["num_chs"], "feature_info")
+    if all(w is not None for w in widths):
         return widths
-    index = {id(b): i for i, b in enumerate(blocks)}
-    for entry in info:
-        if not isinstance(entry, dict) or not isinstance(entry.get("num_chs"), int):
-            continue
-        try:
-            module = model.get_submodule(str(entry.get("module", "")))
-        except AttributeError:
-            continue
-        if id(module) in index:
-            widths[index[id(module)]] = entry["num_chs"]
+    for owner, prefix in ((model, ""), (getattr(model, "config", None), "config.")):
+        for name in _STAGE_WIDTH_LISTS:
+            value = getattr(owner, name, None) if owner is not None else None
+            if isinstance(value, (list, tuple)) and len(value) == len(blocks) and all(map(_positive_int, value)):
+                return [w if w is not None else (int(v), prefix + name) for w, v in zip(widths, value, strict=True)]
+    if stages:
+        names = {id(m): n for n, m in model.named_modules()}
+        for i, block in enumerate(blocks):
+            for name in _STAGE_WIDTH_ATTRS:
+                value = getattr(block, name, None)
+                if widths[i] is None and _positive_int(value):
+                    widths[i] = (int(value), f"{names.get(id(block), type(block).__name__)}.{name}")
     return widths
 
 
@@ -338,12 +377,21 @@ class FeatureTap:
         layout: ``"NCHW"`` or ``"NHWC"``: the layout of 4-D block outputs (hierarchical encoders, CNN stages);
             default: the model's ``output_fmt`` (timm Swin: NHWC), else read from each output's shape and the
             block's width (``feature_info``), else NCHW.
+        strides: the grid of token outputs ``(B, N, C)`` whose grid is not the patch grid, as the stride of each
+            block (an int for every block, or one int or (h, w) per block): block ``i`` of an ``H x W`` input has an
+            ``H / s_i x W / s_i`` grid (floor or ceil). Rarely needed: a stage that returns its grid (MSCRF's Swin
+            returns ``(tokens, H, W, ...)``) gives it, and the strides ``patch * 2^k`` of stages that halve their
+            grid are tried for hierarchical encoders.
+        options_name: the argument that holds these options where the caller wrote them, for error messages
+            (``HierarchicalSupervision`` passes ``"student_options"``/``"teacher_options"``); None: ``blocks=``.
 
     Attributes:
         model: the unwrapped model; ``blocks``; ``layers``: the non-negative indices; ``depth``: number of blocks;
         ``prefix_tokens``; ``patch_size``; ``width``: channel count read from the model (``embed_dim``,
         ``num_features`` or ``config.hidden_size``), or None; ``widths``: one per captured layer (different per
-        stage for hierarchical encoders); ``kind``: which detection rule applied (``hierarchical`` for stages).
+        stage for hierarchical encoders: ``feature_info``, a per-stage list such as ``num_features``, or the stage's
+        ``out_dim``/``dim``); ``width_sources``: where each of ``widths`` was read; ``kind``: which detection rule
+        applied (``hierarchical`` for stages).
 
     Shape:
         - :meth:`pop` returns ``len(layers)`` tensors :math:`(B, C, H, W)`, :math:`B` summed over the forwards
@@ -372,7 +420,10 @@ class FeatureTap:
         enabled: bool = True,
         max_pending: int = 32,
         layout: str | None = None,
+        strides: int | tuple[int, int] | Sequence[int | tuple[int, int]] | None = None,
+        options_name: str | None = None,
     ) -> None:
+        self.options_name = options_name
         if layout not in (None, "NCHW", "NHWC"):
             raise ValueError(f"layout must be 'NCHW', 'NHWC' or None (detect), got {layout!r}")
         if isinstance(max_pending, bool) or not isinstance(max_pending, int) or max_pending < 1:
@@ -380,7 +431,7 @@ class FeatureTap:
         self.max_pending = max_pending
         self.role: str | None = None  # who owns the tap (HierarchicalSupervision marks its student tap)
         self.model = unwrap_model(model)
-        found, self.kind = _find_blocks(self.model, blocks)
+        found, self.kind = _find_blocks(self.model, blocks, options_name)
         self.blocks: tuple[nn.Module, ...] = tuple(found)
         self.depth = len(self.blocks)
         self.layers: tuple[int, ...] = self._normalize_layers(layers)
@@ -390,7 +441,9 @@ class FeatureTap:
             raise ValueError(f"prefix_tokens must be a non-negative int or None, got {prefix_tokens!r}")
         self.prefix_tokens = prefix_tokens if prefix_tokens is not None else _find_prefix_tokens(self.model)
         self.patch_size = _pair(patch_size, "patch_size") if patch_size is not None else _find_patch_size(self.model)
-        block_widths = _find_block_widths(self.model, self.blocks)
+        self._strides = self._normalize_strides(strides)
+        found_widths = _find_block_widths(self.model, self.blocks, stages=self.kind in ("hierarchical", "explicit"))
+        block_widths = [w[0] if w is not None else None for w in found_widths]
         self._block_widths = block_widths
         self.width = _find_width(self.model) if self.kind != "hierarchical" else None
         if self.kind == "hierarchical" and len({block_widths[i] for i in self.layers}) == 1:
@@ -399,6 +452,12 @@ class FeatureTap:
         self.widths: tuple[int | None, ...] = tuple(
             block_widths[i] if block_widths[i] is not None else self.width for i in self.layers
         )
+        model_width = "the model's embed_dim/num_features/config.hidden_size"
+        self.width_sources: tuple[str | None, ...] = tuple(
+            found_widths[i][1] if found_widths[i] is not None else (model_width if self.width is not None else None)
+            for i in self.layers
+        )
+        self._grids: dict[tuple, tuple[tuple[int, int], int]] = {}  # (block, tokens, input size) -> (grid, prefix)
         model_format = getattr(self.model, "output_fmt", None)
         self.layout = layout or (str(model_format) if model_format in ("NCHW", "NHWC") else None)
         self.norm = bool(norm)
@@ -426,6 +485,21 @@ class FeatureTap:
             self._handles.append(module.register_forward_hook(_TapHook(self, "exit"), always_call=True))
 
     # ---------------------------------------------------------------------------------------------------------------
+    def _hint(self, name: str) -> str:
+        return _hint(name, self.options_name)
+
+    def _normalize_strides(self, strides: Any) -> list[tuple[int, int]] | None:
+        if strides is None:
+            return None
+        if isinstance(strides, int) and not isinstance(strides, bool):
+            return [_pair(strides, "strides")] * self.depth
+        if isinstance(strides, str) or not isinstance(strides, Sequence) or len(strides) != self.depth:
+            raise ValueError(
+                f"strides must be an int, or one int or (h, w) pair for each of the {self.depth} blocks, got "
+                f"{strides!r}"
+            )
+        return [_pair(v, "strides") for v in strides]
+
     def _normalize_layers(self, layers: Sequence[int] | None) -> tuple[int, ...]:
         if layers is None:
             return tuple(range(self.depth))
@@ -451,6 +525,8 @@ class FeatureTap:
         return not _in_backward()
 
     def _on_input(self, module: nn.Module, args: tuple, kwargs: dict) -> None:
+        if _in_backward():  # activation-checkpoint recomputation: not a forward of its own
+            return
         if not self._active():
             # A forward we must not capture (e.g. under no_grad): its blocks must not land in an older record.
             self._current = None
@@ -483,10 +559,15 @@ class FeatureTap:
             self._current = None
 
     def _on_exit(self, module: nn.Module, args: tuple, output: Any) -> None:
-        if output is None and not _is_compiling():  # torch calls always_call hooks with None when forward raised
+        # torch calls always_call hooks with None when forward raised. In the backward pass (a recomputation of
+        # non-reentrant activation checkpointing) None only means the recomputation stopped early, as it does once
+        # it has what backward needs: the forward's capture must survive it.
+        if output is None and not _is_compiling() and not _in_backward():
             self._abort()
 
     def _on_block(self, position: int, module: nn.Module, args: tuple, output: Any) -> None:
+        if _in_backward():  # recomputation (see _on_exit): neither a new capture nor an aborted forward
+            return
         if output is None and not _is_compiling():
             self._abort()
             return
@@ -590,16 +671,57 @@ class FeatureTap:
             converted[position] = self._to_map(position, outputs[position], record["sizes"])
         return [converted[position] for position in self.layers]
 
-    def _to_map(self, position: int, output: Any, sizes: list[tuple[int, int]]) -> Tensor:
+    def maps_from(self, outputs: Sequence[Any], image_size: int | tuple[int, int] | None = None) -> list[Tensor]:
+        """The ``(B, C, H, W)`` maps of block outputs you extracted yourself, converted as :meth:`pop` converts the
+        captured ones (prefix tokens dropped, the grid, ``norm``, the layout): one entry per element of ``layers``,
+        in that order. Nothing is captured or released; the hooks need not be attached.
+
+        Each entry may be a map ``(B, C, H, W)`` (``(B, H, W, C)`` under ``layout="NHWC"``), tokens
+        ``(B, P + H*W, C)`` with or without their ``P`` prefix tokens (Hugging Face ``output_hidden_states``,
+        dinov3 ``get_intermediate_layers(..., reshape=False)``), or a block's tuple output. Tokens need
+        ``image_size``, the ``(H, W)`` of the image the model ran on, for their grid.
+
+        Example:
+            >>> import timm
+            >>> vit = timm.create_model("vit_small_patch16_dinov3", pretrained=False, depth=2, embed_dim=32,
+            ...                         num_heads=2)
+            >>> tap = FeatureTap(vit, layers=[0, 1])
+            >>> tap.remove()  # no hooks needed
+            >>> tokens = [torch.randn(2, 5 + 2 * 4, 32), torch.randn(2, 2 * 4, 32)]  # with and without the prefix
+            >>> [tuple(m.shape) for m in tap.maps_from(tokens, image_size=(32, 64))]
+            [(2, 32, 2, 4), (2, 32, 2, 4)]
+        """
+        if isinstance(outputs, Tensor) or not isinstance(outputs, Sequence):
+            raise TypeError(
+                f"outputs must be a sequence of tensors, one per entry of layers {list(self.layers)}, got "
+                f"{type(outputs).__name__}"
+            )
+        if len(outputs) != len(self.layers):
+            raise ValueError(
+                f"expected {len(self.layers)} outputs, one per entry of layers {list(self.layers)} in that order, got "
+                f"{len(outputs)}"
+            )
+        sizes = [] if image_size is None else [_pair(image_size, "image_size")]
+        return [
+            self._to_map(position, output, sizes, explicit=True)
+            for position, output in zip(self.layers, outputs, strict=True)
+        ]
+
+    def _to_map(self, position: int, output: Any, sizes: list[tuple[int, int]], explicit: bool = False) -> Tensor:
+        stated = None
         if isinstance(output, list):  # dinov3 list path: one tensor per crop
             crops = output
             if not all(isinstance(t, Tensor) for t in crops):
                 raise ValueError(f"block {position} returned a list that is not all tensors")
             crop_sizes = sizes[-len(crops) :] if len(sizes) >= len(crops) else [None] * len(crops)
-        elif isinstance(output, tuple):  # older transformers layers: (hidden_states, attentions, ...)
+        elif isinstance(output, tuple):
+            # older transformers layers: (hidden_states, attentions, ...); Swin stages of detection code (MSCRF):
+            # (tokens, H, W, downsampled tokens, H/2, W/2), whose two ints are the grid of the tokens
             if not output or not isinstance(output[0], Tensor):
                 raise ValueError(f"block {position} returned a tuple whose first element is not a tensor")
             crops, crop_sizes = [output[0]], [sizes[-1] if sizes else None]
+            if len(output) >= 3 and all(_positive_int(v) for v in output[1:3]):
+                stated = (int(output[1]), int(output[2]))
         elif isinstance(output, Tensor):
             crops, crop_sizes = [output], [sizes[-1] if sizes else None]
         else:
@@ -607,7 +729,9 @@ class FeatureTap:
                 f"block {position} returned {type(output).__name__}; FeatureTap understands a tensor, a tuple whose "
                 "first element is the hidden states, or a list of tensors"
             )
-        maps = [self._tensor_to_map(position, t, size) for t, size in zip(crops, crop_sizes, strict=True)]
+        maps = [
+            self._tensor_to_map(position, t, size, stated, explicit) for t, size in zip(crops, crop_sizes, strict=True)
+        ]
         if len(maps) == 1:
             return maps[0]
         if len({tuple(m.shape[1:]) for m in maps}) > 1:
@@ -617,7 +741,14 @@ class FeatureTap:
             )
         return torch.cat(maps)
 
-    def _tensor_to_map(self, position: int, tokens: Tensor, size: tuple[int, int] | None) -> Tensor:
+    def _tensor_to_map(
+        self,
+        position: int,
+        tokens: Tensor,
+        size: tuple[int, int] | None,
+        stated: tuple[int, int] | None = None,
+        explicit: bool = False,
+    ) -> Tensor:
         if tokens.ndim == 4:
             if self.norm:
                 raise ValueError(f"norm=True applies to tokens, but block {position} returned a 4-D map")
@@ -627,17 +758,21 @@ class FeatureTap:
                 f"block {position} returned a {tokens.ndim}-D tensor {tuple(tokens.shape)}; expected tokens "
                 "(B, N, C) or a map (B, C, H, W)"
             )
-        if size is None:
-            raise ValueError(
-                f"cannot reshape the tokens of block {position}: no (B, C, H, W) image reached "
-                f"{type(self._input_module).__name__}, so the grid is unknown"
-            )
-        if self.patch_size is None:
-            raise ValueError(
-                f"cannot reshape the tokens of block {position}: the patch size of {type(self.model).__name__} is "
-                "unknown; pass patch_size="
-            )
-        grid, prefix = self._grid(position, tokens.shape[1], size)
+        if stated is not None and tokens.shape[1] == stated[0] * stated[1]:
+            grid, prefix = stated, 0
+        else:
+            if size is None:
+                where = (
+                    "image_size was not given" if explicit else
+                    f"no (B, C, H, W) image reached {type(self._input_module).__name__}"
+                )  # fmt: skip
+                raise ValueError(f"cannot reshape the tokens of block {position}: {where}, so the grid is unknown")
+            if self.patch_size is None and self._strides is None and self.kind not in ("hierarchical", "explicit"):
+                raise ValueError(
+                    f"cannot reshape the tokens of block {position}: the patch size of {type(self.model).__name__} "
+                    f"is unknown; pass {self._hint('patch_size')}"
+                )
+            grid, prefix = self._grid(position, tokens.shape[1], size, explicit)
         if self._norm_module is not None:
             tokens = self._norm_module(tokens[:, prefix:])
             prefix = 0
@@ -653,28 +788,91 @@ class FeatureTap:
                 layout = "NHWC"
         layout = layout or "NCHW"
         channels = output.shape[1] if layout == "NCHW" else output.shape[-1]
-        if width is not None and channels != width:
+        if width is not None and channels != width and self._width_is_stated(position):
             raise ValueError(
                 f"block {position} returned {tuple(output.shape)}, read as {layout}: {channels} channels, but its "
-                f"width is {width} (feature_info); pass layout='NCHW' or 'NHWC'"
+                f"width is {width} (feature_info); pass {self._hint('layout')} 'NCHW' or 'NHWC'"
             )
         return output.permute(0, 3, 1, 2) if layout == "NHWC" else output
 
-    def _grid(self, position: int, count: int, size: tuple[int, int]) -> tuple[tuple[int, int], int]:
-        (height, width), (ph, pw) = size, self.patch_size
-        floor = (height // ph, width // pw)
-        ceil = (math.ceil(height / ph), math.ceil(width / pw))  # dynamic padding (timm dynamic_img_pad)
-        for grid in dict.fromkeys((floor, ceil)):
+    def _width_is_stated(self, position: int) -> bool:
+        """Whether the width of block ``position`` is the model's own statement (timm ``feature_info``) rather than
+        a reading of attributes, which may be wrong (HierarchicalSupervision checks those against the output)."""
+        return position in self.layers and self.width_sources[self.layers.index(position)] == "feature_info"
+
+    def _grid(self, position: int, count: int, size: tuple[int, int], explicit: bool) -> tuple[tuple[int, int], int]:
+        key = (position, count, size, explicit)
+        found = self._grids.get(key)
+        if found is None:
+            found = self._find_grid(position, count, size, explicit)
+            if len(self._grids) > 256:  # input sizes are few in practice; keep the cache bounded anyway
+                self._grids.clear()
+            self._grids[key] = found
+        return found
+
+    def _find_grid(
+        self, position: int, count: int, size: tuple[int, int], explicit: bool
+    ) -> tuple[tuple[int, int], int]:
+        """The token grid of block ``position`` for an input of ``size``, and its prefix token count.
+
+        Tried in order: the stride given for the block (``strides=``); the patch grid (floor, then ceil for
+        dynamically padded inputs), for a ViT with the model's prefix count or whatever exceeds the grid; for
+        hierarchical encoders (and explicit blocks), the strides ``patch * 2^k`` (k = 1..6) of stages that halve
+        their grid. Except for a ViT's patch grid, the prefix must be exactly the model's count (or none), so that
+        dropped tokens are never mistaken for a coarser grid plus a prefix.
+        """
+        height, width = size
+        known = self.prefix_tokens
+        exact = [known] if known is not None else [0]
+        if explicit and 0 not in exact:
+            exact.append(0)  # tokens extracted by the user may come without their prefix (dinov3 reshape=False)
+        loose = exact if explicit and known is not None else ([known] if known is not None else [None])
+
+        def fits(grid: tuple[int, int], prefixes: list[int | None]) -> int | None:
             if grid[0] <= 0 or grid[1] <= 0:
-                continue
-            prefix = self.prefix_tokens if self.prefix_tokens is not None else count - grid[0] * grid[1]
-            if prefix >= 0 and prefix + grid[0] * grid[1] == count:
-                return grid, prefix
-        expected = "?" if self.prefix_tokens is None else f"{self.prefix_tokens} + {floor[0]}*{floor[1]}"
+                return None
+            for wanted in prefixes:
+                prefix = count - grid[0] * grid[1] if wanted is None else wanted
+                if prefix >= 0 and prefix + grid[0] * grid[1] == count:
+                    return prefix
+            return None
+
+        def grids(stride: tuple[int, int]) -> list[tuple[int, int]]:
+            floor = (height // stride[0], width // stride[1])
+            ceil = (math.ceil(height / stride[0]), math.ceil(width / stride[1]))  # timm dynamic_img_pad
+            return list(dict.fromkeys((floor, ceil)))
+
+        if self._strides is not None:
+            candidates = [(self._strides[position], exact)]
+        else:
+            patch_prefixes = exact if self.kind == "hierarchical" else loose
+            candidates = [(self.patch_size, patch_prefixes)] if self.patch_size is not None else []
+            if self.kind in ("hierarchical", "explicit"):
+                base = self.patch_size or (1, 1)
+                first = 1 if self.patch_size is not None else 0
+                candidates += [((base[0] << k, base[1] << k), exact) for k in range(first, 7)]
+        for stride, prefixes in candidates:
+            for grid in grids(stride):
+                prefix = fits(grid, prefixes)
+                if prefix is not None:
+                    return grid, prefix
+        stride = self._strides[position] if self._strides is not None else self.patch_size
+        if stride is None:
+            described = f"no stride 2^k (k = 0..6) gives a grid of {count} tokens"
+        else:
+            floor = grids(stride)[0]
+            expected = "?" if known is None else f"{known} + {floor[0]}*{floor[1]}"
+            what = "stride" if self._strides is not None else "patch size"
+            described = (
+                f"a {height}x{width} input with {what} {stride[0]}x{stride[1]} gives a {floor[0]}x{floor[1]} grid "
+                f"({expected} tokens with the prefix)"
+            )
+            if self.kind in ("hierarchical", "explicit") and self._strides is None:
+                described += ", and no stride patch * 2^k (k = 1..6) fits either"
         raise ValueError(
-            f"block {position} output {count} tokens, but a {height}x{width} input with patch size {ph}x{pw} gives a "
-            f"{floor[0]}x{floor[1]} grid ({expected} tokens with the prefix); pass the right patch_size= / "
-            "prefix_tokens=, or disable token dropping (patch dropout) for distillation"
+            f"block {position} output {count} tokens, but {described}; pass the right {self._hint('patch_size')} / "
+            f"{self._hint('prefix_tokens')}, {self._hint('strides')} (one stride per block, for stages with "
+            "grids of their own), or disable token dropping (patch dropout) for distillation"
         )
 
     # ---------------------------------------------------------------------------------------------------------------
