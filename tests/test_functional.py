@@ -598,10 +598,13 @@ ERRORS = [
         r"rgb must have shape \(B, 3, H, W\), got \(3, 4, 4\)",
     ),
     (
-        lambda: F.luminance_confidence(torch.randn(2, 3, 4, 4) - 5),
-        r"raw intensities in \[0, 255.0\].*minimum of -",
+        lambda: F.luminance_confidence(torch.zeros(2, 3, 4, 4, dtype=torch.uint8), max_value=1.0),
+        r"integer dtype torch.uint8, whose images are not in \[0, 1\], but max_value=1.0",
     ),
-    (lambda: F.luminance_confidence(torch.full((1, 3, 2, 2), 255.0), max_value=1.0), r"maximum of 255"),
+    (
+        lambda: F.luminance_confidence(torch.zeros(2, 3, 4, 4, dtype=torch.int16), max_value=0.5),
+        r"integer dtype torch.int16.*pass the white level",
+    ),
     (
         lambda: F.luminance_confidence(torch.rand(1, 3, 2, 2), contrast_norm="std"),
         r"contrast_norm must be one of",

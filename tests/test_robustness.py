@@ -151,24 +151,54 @@ def test_empty_inputs_are_refused(shape):
 
 
 # ----------------------------------------------------------------------------------------------------
-# item 4: RGB in [0, 1] with max_value=255
+# item 4 (issue 11), redone for issue 17: data never stops a run. RGB in [0, 1] with max_value=255 was refused from
+# one batch's values, so a dark night frame (0..255 units, fractional after a resize) stopped training. Now the
+# confidence inspects no values (overshoot is clipped, a dark batch scores low) and the wrapper judges the declared
+# range from its first batches only.
 # ----------------------------------------------------------------------------------------------------
-def test_unit_range_rgb_with_max_value_255_is_refused():
-    """Before: confidence 0.0018 and a loss 0.0015 instead of 0.55: the distillation silently off."""
-    rgb = torch.rand(2, 3, 8, 8)
-    with pytest.raises(ValueError, match=r"max_value=1\.0"):
-        F.luminance_confidence(rgb)
-    with pytest.raises(ValueError, match=r"max_value=1\.0"):
-        td.LuminanceConfidence()(rgb)
-    assert F.luminance_confidence(rgb, max_value=1.0).min() > 0.1
-    # pitch-black 8-bit data (integer values 0 and 1) is legitimate and accepted, as is an all-black batch
-    dark = torch.randint(0, 2, (2, 3, 8, 8)).float()
-    assert F.luminance_confidence(dark).max() < 0.01
-    assert F.luminance_confidence(torch.randint(0, 2, (2, 3, 8, 8), dtype=torch.uint8)).max() < 0.01
-    assert F.luminance_confidence(torch.zeros(2, 3, 8, 8)).max() == 0
+def _plain_clipped_confidence(rgb: torch.Tensor, max_value: float = 255.0) -> torch.Tensor:
+    """Eq. 8-11 on the image clipped to [0, max_value], one image at a time in float64 NumPy."""
+    out = []
+    for image in np.clip(rgb.double().numpy() / max_value, 0.0, 1.0):
+        y = 0.2126 * image[0] + 0.7152 * image[1] + 0.0722 * image[2]
+        out.append((y.mean() + y.std() / 0.5) / 2)
+    return torch.tensor(out, dtype=torch.float64)
 
 
-def test_unit_range_rgb_is_refused_through_the_wrapper(one_thread):
+def test_dark_fractional_batches_never_raise_and_score_low():
+    """Property sweep: 300 random dark batches in 0..255 units whose maximum is below 2 and fractional (a night
+    frame after a resize), of random sizes. Before: ValueError "rgb looks like images in [0, 1]" for each."""
+    gen = torch.Generator().manual_seed(40)
+    for case in range(300):
+        batch, height, width = (int(v) for v in torch.randint(1, 6, (3,), generator=gen))
+        peak = float(torch.rand((), generator=gen)) * 2.0
+        rgb = torch.rand(batch, 3, height * 2, width * 3, generator=gen, dtype=torch.float64) * peak
+        got = F.luminance_confidence(rgb)
+        assert got.shape == (batch,) and torch.isfinite(got).all(), case
+        torch.testing.assert_close(got, _plain_clipped_confidence(rgb), rtol=1e-12, atol=1e-15)
+        # brightness <= peak / 255 and std / 0.5 <= peak / 255: the confidence of a dark image is at most its peak
+        assert bool((got <= peak / 255 + 1e-12).all()), case
+        assert torch.equal(td.LuminanceConfidence()(rgb), got)
+
+
+def test_resize_overshoot_is_clipped_not_refused():
+    """Bicubic and antialiased resizes of 0..255 images overshoot (here -40..+290): clipped for the confidence."""
+    torch.manual_seed(41)
+    edges = torch.zeros(2, 3, 16, 16)
+    edges[..., 8:] = 255.0
+    edges[1, :, ::2] = 255.0 - edges[1, :, ::2]  # stripes: strong ringing
+    for antialias in (False, True):
+        resized = torch.nn.functional.interpolate(edges, size=(11, 13), mode="bicubic", antialias=antialias)
+        assert resized.min() < -1 and resized.max() > 256  # the overshoot is real
+        got = F.luminance_confidence(resized)
+        torch.testing.assert_close(got.double(), _plain_clipped_confidence(resized), rtol=1e-6, atol=1e-7)
+        assert bool(((got >= 0) & (got <= 1)).all())
+    # the misuse that the dtype shows is still refused (configuration, not values)
+    with pytest.raises(ValueError, match=r"integer dtype torch.uint8.*max_value=1.0"):
+        F.luminance_confidence(torch.zeros(1, 3, 2, 2, dtype=torch.uint8), max_value=1.0)
+
+
+def _tiny_vits():
     import timm
 
     def vit():
@@ -177,12 +207,83 @@ def test_unit_range_rgb_is_refused_through_the_wrapper(one_thread):
         )
 
     torch.manual_seed(0)
-    teacher, student = vit().eval(), vit()
+    return vit().eval(), vit()
+
+
+def test_a_dark_batch_mid_training_gets_a_low_confidence(one_thread):
+    """Before: the first dark batch (max 0.7 of 255) raised inside hs(rgb), at any step of a long run."""
+    teacher, student = _tiny_vits()
     hs = td.HierarchicalSupervision(teacher, student)
     try:
+        dark = torch.rand(2, 3, 32, 32) * 0.7  # a night frame in 0..255 units, fractional after a resize
         student(torch.randn(2, 3, 32, 32))
-        with pytest.raises(ValueError, match=r"max_value=1\.0"):
-            hs(torch.rand(2, 3, 32, 32))
+        first = hs(dark)  # a dark first batch settles nothing, and raises nothing
+        assert first.confidence.max() < 0.003
+        for step in range(20):
+            student(torch.randn(2, 3, 32, 32))
+            rgb = dark if step % 3 else torch.rand(2, 3, 32, 32) * 255
+            out = hs(rgb)
+            assert torch.isfinite(out.loss)
+            if step % 3:
+                assert out.confidence.max() < 0.003
+        overshoot = torch.nn.functional.interpolate(torch.rand(2, 3, 16, 16) * 255, size=(32, 32), mode="bicubic")
+        student(torch.randn(2, 3, 32, 32))
+        assert torch.isfinite(hs(overshoot).loss)
+    finally:
+        hs.remove()
+
+
+@pytest.mark.parametrize(
+    "rgb_maker, message",
+    [
+        (lambda: torch.rand(2, 3, 32, 32), r"first 8 rgb batches all lie under 3% of max_value=255.*max_value=1.0"),
+        (
+            lambda: (torch.rand(2, 3, 32, 32) - 0.45) / 0.225,  # ImageNet-normalized, declared raw
+            r"first 8 rgb batches .* normalized already \(pass rgb_input='normalized'",
+        ),
+    ],
+    ids=["unit-range", "normalized"],
+)
+def test_a_wrong_declared_range_is_an_error_within_the_first_batches(one_thread, rgb_maker, message):
+    """Images in [0, 1] (or already normalized) with the default max_value=255 would give the teacher black images
+    and a confidence of ~0.002: refused after 8 such batches in a row, at the start of the run."""
+    teacher, student = _tiny_vits()
+    hs = td.HierarchicalSupervision(teacher, student)
+    try:
+        for _ in range(7):
+            student(torch.randn(2, 3, 32, 32))
+            hs(rgb_maker())
+        student(torch.randn(2, 3, 32, 32))
+        with pytest.raises(ValueError, match=message):
+            hs(rgb_maker())
+    finally:
+        hs.remove()
+
+
+def test_declared_range_errors_at_the_first_call_and_settled_runs_never_check(one_thread):
+    teacher, student = _tiny_vits()
+    hs = td.HierarchicalSupervision(teacher, student, max_value=1.0)
+    try:
+        student(torch.randn(2, 3, 32, 32))
+        with pytest.raises(ValueError, match=r"values up to 255, .*max_value=1\).*255 for 8-bit"):
+            hs(torch.rand(2, 3, 32, 32) * 255)  # 0..255 images declared in [0, 1]
+        student(torch.randn(2, 3, 32, 32))
+        with pytest.raises(ValueError, match=r"values down to .* looks mean/std normalized"):
+            hs(torch.randn(2, 3, 32, 32) * 2)
+        student(torch.randn(2, 3, 32, 32))
+        hs(torch.rand(2, 3, 32, 32))  # in range: settled, never checked again
+        student(torch.randn(2, 3, 32, 32))
+        assert torch.isfinite(hs(torch.rand(2, 3, 32, 32) * 3).loss)  # no batch is judged mid-training
+    finally:
+        hs.remove()
+    hs = td.HierarchicalSupervision(teacher, student, rgb_input="normalized", teacher_normalization="imagenet")
+    try:
+        student(torch.randn(2, 3, 32, 32))
+        with pytest.raises(ValueError, match=r"rgb_input='normalized' declares .* spans .* instead of \[0, 1\]"):
+            hs(torch.rand(2, 3, 32, 32) * 255)
+        student(torch.randn(2, 3, 32, 32))
+        with pytest.raises(ValueError, match=r"confidence must lie in \[0, 1\].*first call"):
+            hs(torch.randn(2, 3, 32, 32), confidence=torch.tensor([0.5, 80.0]))
     finally:
         hs.remove()
 

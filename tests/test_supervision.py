@@ -86,6 +86,14 @@ def plain_confidence(rgb: torch.Tensor, max_value: float = 255.0) -> torch.Tenso
     return (mean + std / 0.5) / 2
 
 
+def imagenet(rgb: torch.Tensor, max_value: float = 255.0) -> torch.Tensor:
+    """What a DINOv3 teacher is fed, written out per channel: (rgb / white - mean_c) / std_c, ImageNet statistics."""
+    out = torch.empty_like(rgb, dtype=torch.float64)
+    for c, (mean, std) in enumerate(zip((0.485, 0.456, 0.406), (0.229, 0.224, 0.225), strict=True)):
+        out[:, c] = (rgb[:, c].double() / max_value - mean) / std
+    return out.to(rgb.dtype if rgb.is_floating_point() else torch.float32)
+
+
 def images(batch: int = 2, size=(32, 64), seed: int = 1):
     gen = torch.Generator().manual_seed(seed)
     thermal = torch.rand(batch, 3, *size, generator=gen, dtype=torch.float64)
@@ -115,7 +123,7 @@ def test_timm_dinov3_pair_equals_hierarchical_loss_on_forward_intermediates():
     out = hs(rgb)
     with torch.no_grad():
         ref_s = timm_maps(student, thermal, [0, 1, 2])
-        ref_t = timm_maps(teacher, rgb, [0, 1, 2])
+        ref_t = timm_maps(teacher, imagenet(rgb), [0, 1, 2])
     hs.student_tap.clear()  # the reference forward above was captured too
     confidence = plain_confidence(rgb)
     ref = hierarchical_loss(ref_s, ref_t, confidence=confidence)
@@ -138,7 +146,7 @@ def test_hf_dinov2_with_registers_pair_equals_hierarchical_loss_on_hidden_states
     hs.remove()
     with torch.no_grad():
         ref_s = hf_maps(student, thermal, [0, 2], prefix=5, patch=8)
-        ref_t = hf_maps(teacher, rgb, [0, 2], prefix=5, patch=8)
+        ref_t = hf_maps(teacher, imagenet(rgb), [0, 2], prefix=5, patch=8)
     ref = hierarchical_loss(ref_s, ref_t, lambda_kl=0.3, corr_mode="rows", confidence=plain_confidence(rgb))
     assert_output_equal(out, ref)
 
@@ -156,7 +164,7 @@ def test_wider_deeper_teacher_gets_projectors_and_spaced_layers():
     student(thermal)
     out = hs(rgb)
     with torch.no_grad():
-        ref_t = timm_maps(teacher, rgb, [1, 3, 5])
+        ref_t = timm_maps(teacher, imagenet(rgb), [1, 3, 5])
     ref_s = [p(m) for p, m in zip(projectors, timm_maps(student, thermal, [0, 1, 2]), strict=True)]
     hs.student_tap.clear()
     assert_output_equal(out, hierarchical_loss(ref_s, ref_t, confidence=plain_confidence(rgb)))
@@ -173,7 +181,7 @@ def test_teacher_grid_is_resized_to_the_student_grid():
     with torch.no_grad():
         ref_t = [
             F.interpolate(m, size=(2, 4), mode="bilinear", align_corners=False, antialias=True)
-            for m in timm_maps(teacher, rgb, [0, 1])  # 4 x 8 at patch 8
+            for m in timm_maps(teacher, imagenet(rgb), [0, 1])  # 4 x 8 at patch 8
         ]
         ref_s = timm_maps(student, thermal, [0, 1])
     assert_output_equal(out, hierarchical_loss(ref_s, ref_t, verification=None))
@@ -187,7 +195,7 @@ def test_verification_modes_and_explicit_confidence(verification):
     hs = HierarchicalSupervision(teacher, student, verification=verification)
     confidence = torch.tensor([0.25, 0.9], dtype=torch.float64)
     with torch.no_grad():
-        ref_s, ref_t = timm_maps(student, thermal, [0, 1]), timm_maps(teacher, rgb, [0, 1])
+        ref_s, ref_t = timm_maps(student, thermal, [0, 1]), timm_maps(teacher, imagenet(rgb), [0, 1])
     student(thermal)
     explicit = hs(rgb, confidence=confidence)
     student(thermal)
@@ -198,19 +206,101 @@ def test_verification_modes_and_explicit_confidence(verification):
     assert_output_equal(from_rgb, ref)
 
 
-def test_teacher_input_normalization_is_undone_for_the_confidence():
+def test_raw_rgb_is_normalized_for_the_teacher_and_scored_unnormalized():
+    """The default contract: hs(rgb) takes raw 0..255 RGB; the teacher sees it ImageNet-normalized (what DINOv3 was
+    trained with), the confidence is computed on the raw image."""
+    teacher, student = dinov3(depth=1, seed=0), dinov3(depth=1, seed=1)
+    thermal, rgb = images()
+    seen = []
+    handle = teacher.patch_embed.register_forward_pre_hook(lambda module, args: seen.append(args[0]))
+    hs = HierarchicalSupervision(teacher, student)
+    student(thermal)
+    out = hs(rgb)
+    torch.testing.assert_close(seen[0], imagenet(rgb), rtol=1e-12, atol=1e-12)
+    assert seen[0].max() < 3 and seen[0].min() < -1.5  # not raw intensities
+    torch.testing.assert_close(out.confidence, plain_confidence(rgb), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(hs.teacher_input(rgb), imagenet(rgb), rtol=1e-12, atol=1e-12)
+    hs.remove()
+    # uint8 input: the same teacher input and confidence
+    rgb8 = rgb.round().to(torch.uint8)
+    hs = HierarchicalSupervision(teacher, student)
+    student(thermal)
+    out8 = hs(rgb8)
+    torch.testing.assert_close(seen[-1], imagenet(rgb8.double()), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(out8.confidence, plain_confidence(rgb8.double()), rtol=1e-6, atol=1e-7)
+    hs.remove()
+    # [0, 1] images with max_value=1.0 and custom statistics (in [0, 1] units)
+    stats = ((0.5, 0.4, 0.3), (0.2, 0.25, 0.3))
+    hs = HierarchicalSupervision(teacher, student, max_value=1.0, teacher_normalization=stats)
+    student(thermal)
+    out = hs(rgb / 255)
+    expected = (rgb / 255 - torch.tensor(stats[0]).view(1, 3, 1, 1)) / torch.tensor(stats[1]).view(1, 3, 1, 1)
+    torch.testing.assert_close(seen[-1], expected.double())
+    torch.testing.assert_close(out.confidence, plain_confidence(rgb), rtol=1e-9, atol=1e-9)
+    hs.remove()
+    # no normalization: the teacher gets rgb exactly as passed
+    hs = HierarchicalSupervision(teacher, student, teacher_normalization=None)
+    student(thermal)
+    hs(rgb)
+    assert torch.equal(seen[-1], rgb)
+    hs.remove()
+    handle.remove()
+
+
+def test_normalized_rgb_is_declared_and_undone_for_the_confidence():
     teacher, student = dinov3(depth=1, seed=0), dinov3(depth=1, seed=1)
     thermal, rgb = images()
     rgb[1, :, :8] = 0.0  # black pixels: restored from the normalized value they must not come back negative
-    mean, std = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
-    normalized = (rgb / 255 - torch.tensor(mean).view(1, 3, 1, 1)) / torch.tensor(std).view(1, 3, 1, 1)
-    hs = HierarchicalSupervision(teacher, student, teacher_input_mean=mean, teacher_input_std=std, max_value=1.0)
+    normalized = imagenet(rgb)
+    reference = HierarchicalSupervision(teacher, student)
     student(thermal)
-    out = hs(normalized.to(torch.float64))
+    ref = reference(rgb)
+    reference.remove()
+    hs = HierarchicalSupervision(teacher, student, rgb_input="normalized", teacher_normalization="imagenet")
+    assert hs.confidence_fn.max_value == 1.0
+    student(thermal)
+    out = hs(normalized)
     torch.testing.assert_close(out.confidence, plain_confidence(rgb), rtol=1e-6, atol=1e-6)
-    hs.remove()  # one live wrapper per student
-    with pytest.warns(UserWarning, match="max_value=1.0"):
+    assert_output_equal(out, ref, rtol=1e-6, atol=1e-7)  # the same teacher input as the raw path
+    assert hs.teacher_input(normalized) is normalized
+    hs.remove()
+    # the deprecated arguments (statistics in raw units) still work, with a warning that says what to write
+    mean, std = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
+    with pytest.warns(FutureWarning, match=r"rgb_input='normalized', teacher_normalization='imagenet'"):
+        old = HierarchicalSupervision(teacher, student, teacher_input_mean=mean, teacher_input_std=std, max_value=1.0)
+    assert old.rgb_input == "normalized"
+    student(thermal)
+    assert_output_equal(old(normalized), out, rtol=1e-12, atol=1e-12)
+    old.remove()
+    raw_units = tuple(v * 255 for v in mean), tuple(v * 255 for v in std)
+    with pytest.warns(FutureWarning, match=r"teacher_normalization='imagenet'"):
+        old = HierarchicalSupervision(teacher, student, teacher_input_mean=raw_units[0], teacher_input_std=raw_units[1])
+    student(thermal)
+    assert_output_equal(old(normalized), out, rtol=1e-9, atol=1e-9)
+    old.remove()
+    with warnings.catch_warnings(record=True) as caught:  # [0, 1] statistics with max_value=255
+        warnings.simplefilter("always")
         HierarchicalSupervision(teacher, student, teacher_input_mean=mean, teacher_input_std=std).remove()
+    assert [w.category for w in caught] == [FutureWarning, UserWarning] and "max_value=1.0" in str(caught[1].message)
+
+
+def test_teacher_input_contract_errors():
+    teacher, student = dinov3(depth=1, seed=0), dinov3(depth=1, seed=1)
+    with pytest.raises(ValueError, match="rgb_input must be one of"):
+        HierarchicalSupervision(teacher, student, rgb_input="imagenet")
+    with pytest.raises(ValueError, match="rgb_input='normalized' needs the statistics"):
+        HierarchicalSupervision(teacher, student, rgb_input="normalized", teacher_normalization=None)
+    with pytest.raises(ValueError, match=r"look like 0\.\.255 units: divide them by 255"):
+        HierarchicalSupervision(teacher, student, teacher_normalization=((124.0, 116.0, 104.0), (58.0, 57.0, 57.0)))
+    with pytest.raises(ValueError, match="teacher_normalization must be one of"):
+        HierarchicalSupervision(teacher, student, teacher_normalization="dinov3")
+    with pytest.raises(ValueError, match="std must be positive"):
+        HierarchicalSupervision(teacher, student, teacher_normalization=((0.5,) * 3, (0.2, 0.0, 0.2)))
+    with pytest.raises(ValueError, match="cannot be combined"):
+        HierarchicalSupervision(teacher, student, teacher_input_mean=(0.5,) * 3, rgb_input="normalized")
+    with pytest.raises(ValueError, match="teacher_dtype must be a floating torch.dtype"):
+        HierarchicalSupervision(teacher, student, teacher_dtype=torch.int8)
+    assert hooks_in(student) == hooks_in(teacher) == 0
 
 
 def test_stereo_views_are_concatenated_in_order():
@@ -235,7 +325,7 @@ def test_stereo_views_are_concatenated_in_order():
 def test_teacher_is_frozen_hidden_eval_and_moved():
     teacher, student = dinov3(depth=2, seed=0, dtype=torch.float32), dinov3(depth=2, seed=1, dtype=torch.float32)
     teacher.train()
-    hs = HierarchicalSupervision(teacher, student, teacher_input_mean=(0.5,) * 3, max_value=1.0)
+    hs = HierarchicalSupervision(teacher, student, rgb_input="normalized", teacher_normalization=((0.5,) * 3, (1,) * 3))
     assert hs.teacher is teacher and hs.student is student
     assert not any(p.requires_grad for p in teacher.parameters())
     assert all(p.requires_grad for p in student.parameters())
@@ -251,7 +341,7 @@ def test_teacher_is_frozen_hidden_eval_and_moved():
     assert modes == [(False, False)]  # eval mode, no grad
     hs.to(torch.float64)
     assert all(p.dtype == torch.float64 for p in teacher.parameters())
-    assert hs.teacher_input_mean.dtype == torch.float64
+    assert hs.teacher_statistics == ((0.5,) * 3, (1.0,) * 3)
     assert all(p.dtype == torch.float32 for p in student.parameters())  # the student belongs to the user's model
 
 
@@ -280,7 +370,7 @@ def test_runs_elsewhere_do_not_disturb_the_next_loss():
     thermal, rgb = images()
     hs = HierarchicalSupervision(teacher, student)
     with torch.no_grad():
-        ref_s, ref_t = timm_maps(student, thermal, [0, 1]), timm_maps(teacher, rgb, [0, 1])
+        ref_s, ref_t = timm_maps(student, thermal, [0, 1]), timm_maps(teacher, imagenet(rgb), [0, 1])
         ref = hierarchical_loss(ref_s, ref_t, confidence=plain_confidence(rgb))
     student(thermal)
     teacher(rgb)  # a visualization of the teacher, with and without grad
@@ -436,7 +526,9 @@ def test_ema_copy_of_a_wrapped_student_carries_no_capturing_hook(how):
     student(thermal)
     with torch.no_grad():
         ref = hierarchical_loss(
-            timm_maps(student, thermal, [0, 1]), timm_maps(teacher, rgb, [0, 1]), confidence=plain_confidence(rgb)
+            timm_maps(student, thermal, [0, 1]),
+            timm_maps(teacher, imagenet(rgb), [0, 1]),
+            confidence=plain_confidence(rgb),
         )
     assert_output_equal(hs(rgb), ref)
     hs.remove()
@@ -506,7 +598,9 @@ def test_a_forward_that_raises_does_not_poison_the_next_step(where):
     student(thermal)
     with torch.no_grad():
         ref = hierarchical_loss(
-            timm_maps(student, thermal, [0, 1]), timm_maps(teacher, rgb, [0, 1]), confidence=plain_confidence(rgb)
+            timm_maps(student, thermal, [0, 1]),
+            timm_maps(teacher, imagenet(rgb), [0, 1]),
+            confidence=plain_confidence(rgb),
         )
     assert_output_equal(hs(rgb), ref)
 
@@ -528,7 +622,7 @@ def test_swin_student_with_a_dinov3_teacher():
     out = hs(rgb)
     with torch.no_grad():
         own = student.forward_intermediates(thermal, indices=[0, 1, 2, 3], norm=False, intermediates_only=True)
-        t_maps = timm_maps(teacher, rgb, [0, 1, 2, 3])
+        t_maps = timm_maps(teacher, imagenet(rgb), [0, 1, 2, 3])
         pairs_s = [proj(m) for proj, m in zip(hs.projectors, own, strict=True)]
         pairs_t = []
         for s_map, t_map in zip(pairs_s, t_maps, strict=True):
@@ -654,7 +748,9 @@ def test_widths_of_models_without_embed_dim_are_asked_for():
     teacher, student = Encoder(8).double(), Encoder(4).double()
     with pytest.raises(ValueError, match="student and teacher .*pass student_width and teacher_width="):
         HierarchicalSupervision(teacher, student)
-    hs = HierarchicalSupervision(teacher, student, student_width=4, teacher_width=[8, 8], verification=None)
+    hs = HierarchicalSupervision(
+        teacher, student, student_width=4, teacher_width=[8, 8], verification=None, teacher_normalization=None
+    )  # no normalization: the teacher gets rgb as it is
     hs.double()
     x, rgb = torch.rand(2, 3, 6, 6, dtype=torch.float64), torch.rand(2, 3, 6, 6, dtype=torch.float64)
     student(x)

@@ -6,7 +6,7 @@ from . import functional, metrics
 from .features import FeatureTap
 from .functional import SupervisionOutput
 from .losses import CorrelationLoss, PooledCosineLoss, TemperatureKLLoss
-from .supervision import HierarchicalSupervision
+from .supervision import IMAGENET_MEAN, IMAGENET_STD, HierarchicalSupervision
 from .verification import LuminanceConfidence
 
 __version__ = "0.1.0"
@@ -22,4 +22,6 @@ __all__ = [
     "FeatureTap",
     "HierarchicalSupervision",
     "SupervisionOutput",
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
 ]

@@ -45,9 +45,9 @@ _LUMA = (0.2126, 0.7152, 0.0722)
 _MAX_STD_UNIT_INTERVAL = 0.5
 # Smallest accepted KL temperature: below it ``features / T`` overflows float32 for ordinary feature values.
 MIN_TEMPERATURE = 1e-4
-# luminance_confidence: with max_value=255, a float batch whose maximum is below this and that holds fractional
-# values is an image in [0, 1] (8-bit data is integer valued), scored as nearly black: refused.
-_UNIT_RANGE_MAX = 1.5
+# luminance_confidence: an integer image (uint8, 16-bit counts) cannot be in [0, 1]; a white level below this for an
+# integer dtype is a configuration error (judged from the dtype, never from the values).
+_MIN_INTEGER_WHITE = 2.0
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -652,9 +652,12 @@ def luminance_confidence(rgb: Tensor, *, max_value: float = 255.0, contrast_norm
 
     A black image gives 0, a white one 0.5, a half-black half-white one 0.75.
 
-    With ``max_value > 1.5``, a floating-point batch whose maximum is below 1.5 and that holds fractional values is
-    refused (``ValueError`` naming ``max_value=1.0``): it is an image in [0, 1] that would be scored ~0.002 and turn
-    the distillation off. Integer-valued dark batches (true 8-bit data, e.g. black frames) are accepted.
+    The values are never inspected (no host synchronization, and no batch can stop a training run): values outside
+    ``[0, max_value]``, such as the overshoot of a bicubic or antialiased resize (slightly below 0 or above 255),
+    are clipped to it, and a dark batch simply scores low. Misuse is judged from the configuration only: an integer
+    dtype with ``max_value < 2`` is refused. Images in [0, 1] scored with ``max_value=255`` come out as ~0.002 (the
+    distillation then is as good as off): pass the white level of your data. ``HierarchicalSupervision`` checks the
+    range of its first batches against the declared one.
 
     Args:
         rgb: images with values in ``[0, max_value]`` (not mean/std normalized); integer dtypes are accepted.
@@ -680,31 +683,14 @@ def luminance_confidence(rgb: Tensor, *, max_value: float = 255.0, contrast_norm
     _check_choice(contrast_norm, CONTRAST_NORMS, "contrast_norm")
     if rgb.numel() == 0:
         raise ValueError(f"rgb must be non-empty, got shape {tuple(rgb.shape)}")
-    if _has_data(rgb):
-        # One host transfer for both bounds (each tensor comparison below would be a device sync of its own).
-        low, high = (float(v) for v in torch.stack(torch.aminmax(rgb.detach())).tolist())
-        if low < 0:
-            raise ValueError(
-                f"rgb must hold raw intensities in [0, {max_value}], got a minimum of {low:.4g}; "
-                "undo mean/std normalization first"
-            )
-        if high > max_value * (1 + 1e-3):
-            raise ValueError(
-                f"rgb must hold raw intensities in [0, {max_value}], got a maximum of {high:.4g}; "
-                "pass the right max_value (255 for 8-bit images, 1.0 for images in [0, 1])"
-            )
-        if max_value > _UNIT_RANGE_MAX and high < _UNIT_RANGE_MAX and rgb.is_floating_point():
-            # A whole batch at most 1.5 out of 255: either pitch black 8-bit images (integer values, accepted) or
-            # images in [0, 1] (fractional values) that would be scored ~0.002 and switch distillation off.
-            if bool((rgb.detach() != rgb.detach().round()).any()):
-                raise ValueError(
-                    f"rgb looks like images in [0, 1] (maximum {high:.4g}, fractional values) but "
-                    f"max_value={max_value}: they would be scored as nearly black (confidence ~0) and switch the "
-                    "distillation off; pass max_value=1.0 (or scale the images to [0, 255])"
-                )
+    if not rgb.is_floating_point() and max_value < _MIN_INTEGER_WHITE:
+        raise ValueError(
+            f"rgb has the integer dtype {rgb.dtype}, whose images are not in [0, 1], but max_value={max_value}; pass "
+            "the white level of the data (255 for uint8 images)"
+        )
     dtype = torch.float64 if rgb.dtype == torch.float64 else torch.float32
     with _full_precision(rgb):
-        unit = rgb.to(dtype) / max_value
+        unit = (rgb.to(dtype) / max_value).clamp(0.0, 1.0)  # resize overshoot: clipped (NaN stays NaN)
         weights = torch.tensor(_LUMA, dtype=dtype, device=rgb.device).view(1, 3, 1, 1)
         luminance = (unit * weights).sum(dim=1).flatten(1)  # (B, HW)
         brightness = luminance.mean(dim=1)
@@ -716,7 +702,7 @@ def luminance_confidence(rgb: Tensor, *, max_value: float = 255.0, contrast_norm
         elif contrast_norm == "batch":
             low_c, high_c = contrast.min(), contrast.max()
             contrast = _safe_divide(contrast - low_c, high_c - low_c)
-        return (brightness + contrast) / 2
+        return ((brightness + contrast) / 2).clamp(0.0, 1.0)  # [0, 1] also after rounding
 
 
 # ----------------------------------------------------------------------------------------------------
