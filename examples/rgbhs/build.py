@@ -96,6 +96,10 @@ def build_supervision(args: argparse.Namespace, teacher: nn.Module, student: nn.
             **{f"lambda_{k}": v for k, v in alignment_lambdas(args).items()},
             temperature=args.temperature,
             verification=None if args.verification == "none" else args.verification,
+            # The MS^2 reader hands the teacher ImageNet-normalized RGB (and the confidence it computed from the
+            # unnormalized image): declared, so the wrapper neither normalizes it again nor scores it as raw.
+            rgb_input="normalized",
+            teacher_normalization="imagenet",
         )
     except ValueError as error:
         raise ValueError(f"cannot build the hierarchical supervision (--align-layers, lambdas...): {error}") from error

@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from thermo_distill import IMAGENET_MEAN, IMAGENET_STD
 from thermo_distill.functional import luminance_confidence
 
 THERMAL_MAX = 2**14  # the sensor's counts are treated as 14-bit
@@ -20,10 +21,7 @@ THERMAL_MAX = 2**14  # the sensor's counts are treated as 14-bit
 THERMAL_MEAN, THERMAL_STD = 0.45, 0.225  # MSCRF normalization of the [0, 1] thermal image
 
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)  # what the DINOv3 teacher was trained with
-
-
-IMAGENET_STD = (0.229, 0.224, 0.225)
+# IMAGENET_MEAN / IMAGENET_STD (imported from thermo_distill): what the DINOv3 teacher was trained with
 
 
 _LUMA = (0.2126, 0.7152, 0.0722)  # Eq. 8's weights of R, G, B
