@@ -232,8 +232,8 @@ def run_study(
     """Every (seed, fraction, condition) not yet in ``out/results.json``, ``parallel`` subprocesses at a time.
 
     ``order``: ``"preconditions"`` runs the cells of the preconditions first (A and B at the smallest fraction and
-    at 1, every seed), then the rest fraction by fraction; ``"fraction"`` fraction by fraction (smallest first);
-    ``"seed"`` seed by seed.
+    at 1, every seed), then F at 1 (the main job's comparison), then the rest fraction by fraction, A+HS at 1
+    last; ``"fraction"`` fraction by fraction (smallest first); ``"seed"`` seed by seed.
     """
     out.mkdir(parents=True, exist_ok=True)
     path = out / "results.json"
@@ -253,8 +253,17 @@ def run_study(
     if order == "seed":
         jobs.sort(key=lambda j: (j[1], j[0]))
     elif order == "preconditions":
-        ends = (min(protocol["fractions"]), max(protocol["fractions"]))
-        jobs.sort(key=lambda j: not (j[2] in ("A", "B") and j[0] in ends))  # stable: the rest keeps its order
+        low, high = min(protocol["fractions"]), max(protocol["fractions"])
+
+        def priority(job: tuple[float, int, str]) -> int:
+            fraction, _, condition = job
+            if condition in ("A", "B") and fraction in (low, high):
+                return 0
+            if condition == "F" and fraction == high:
+                return 1
+            return 3 if fraction == high else 2
+
+        jobs.sort(key=priority)  # stable: within a priority, fraction by fraction, seed by seed
     todo = [j for j in jobs if run_key(j[2], j[0], j[1]) not in data["runs"]]
     env = dict(os.environ)
     if threads is not None:
