@@ -41,21 +41,20 @@ from typing import Any
 if __name__ == "__main__":
     os.environ.setdefault("GOMP_SPINCOUNT", "1000")  # see examples/train_ms2.py
 
-import torch  # noqa: E402
-from torch import Tensor, nn  # noqa: E402
-from torch.utils.data import DataLoader  # noqa: E402
+import torch
+from torch import Tensor, nn
+from torch.utils.data import DataLoader
 
-_HERE = Path(__file__).resolve().parent
-for _path in (str(_HERE.parent / "examples"), str(_HERE.parent), str(_HERE)):
-    if _path not in sys.path:
-        sys.path.insert(0, _path)
-
-import pretrain_teacher  # noqa: E402
-import train_ms2  # noqa: E402
-from mscrf import build_encoder, load_encoder_weights  # noqa: E402
-from proxy_study import alignment  # noqa: E402
-
-from thermo_distill.supervision import HierarchicalSupervision  # noqa: E402
+import _examples  # noqa: F401  (examples/ on sys.path: the rgbhs package)
+from proxy_study import alignment
+from rgbhs import cli, runtime
+from rgbhs import config as run_config
+from rgbhs.data import loader as data_loader
+from rgbhs.models.config import build_encoder
+from rgbhs.synthetic import prepare
+from rgbhs.synthetic import teacher as pretraining
+from thermo_distill.supervision import HierarchicalSupervision
+from thermo_distill.weights import load_encoder_weights
 
 __all__ = [
     "CONDITIONS",
@@ -298,8 +297,8 @@ def run_seed(
     log: Callable[..., None] = print,
 ) -> None:
     """Every condition (and the ``teacher_rgb`` reference) not in ``done`` on one seed's tree; ``save(key, row)``."""
-    args = train_ms2.resolve_args(
-        train_ms2.build_parser().parse_args(
+    args = cli.resolve_args(
+        cli.build_parser().parse_args(
             [
                 "--synthetic",
                 "--data-root",
@@ -311,12 +310,12 @@ def run_seed(
             ]
         )
     )
-    train_set = train_ms2.make_dataset(args, root, "train", train=True, with_rgb=True)
-    plain = train_ms2.make_dataset(args, root, "train", train=False, with_rgb=True)
+    train_set = data_loader.make_dataset(args, root, "train", train=True, with_rgb=True)
+    plain = data_loader.make_dataset(args, root, "train", train=False, with_rgb=True)
     labelled = _stack(plain, range(0, len(plain), int(protocol["label_every"])), ("thermal", "rgb", "depth"))
     tests = {}
-    for split, _ in train_ms2.TEST_SPLITS:
-        ds = train_ms2.make_dataset(args, root, split, train=False, with_rgb=True)
+    for split, _ in run_config.TEST_SPLITS:
+        ds = data_loader.make_dataset(args, root, split, train=False, with_rgb=True)
         tests[split] = _stack(ds, range(len(ds)), ("thermal", "rgb", "depth", "confidence"))
     teacher = _encoder(protocol)
     load_encoder_weights(teacher, teacher_path)
@@ -386,13 +385,13 @@ def _save_json(path: Path, data: Mapping[str, Any]) -> None:
 
 
 def default_protocol() -> dict[str, Any]:
-    teacher = pretrain_teacher.TeacherConfig()
+    teacher = pretraining.TeacherConfig()
     return {
         "backbone": teacher.backbone,
         "encoder_kwargs": dict(teacher.encoder_kwargs),
         "img_size": list(teacher.img_size),
         "batch_size": 8,
-        "lr": train_ms2.SYNTHETIC_CONFIG["lr"],
+        "lr": run_config.SYNTHETIC_CONFIG["lr"],
         "steps": 800,
         "label_every": 16,
         "seeds": [0, 1, 2],
@@ -547,16 +546,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         protocol["teacher"] = {"file": str(a.teacher)}
         teacher = a.teacher
     else:
-        config = pretrain_teacher.TeacherConfig.from_dict(protocol["teacher"])
-        teacher, _ = pretrain_teacher.cached_teacher(config, train_ms2.SYNTHETIC_TEACHER_CACHE)
-    rt = train_ms2.Runtime()
+        config = pretraining.TeacherConfig.from_dict(protocol["teacher"])
+        teacher, _ = pretraining.cached_teacher(config, prepare.SYNTHETIC_TEACHER_CACHE)
+    rt = runtime.Runtime()
 
     def tree(seed: int) -> Path:
         argv = ["--synthetic", "--seed", str(seed), "--img-size", *map(str, protocol["img_size"])]
         if a.data_cache is not None:
             argv += ["--data-cache", str(a.data_cache)]
-        args = train_ms2.resolve_args(train_ms2.build_parser().parse_args(argv))
-        return train_ms2.prepare_synthetic(args, rt, frames=protocol.get("frames"))
+        args = cli.resolve_args(cli.build_parser().parse_args(argv))
+        return prepare.prepare_synthetic(args, rt, frames=protocol.get("frames"))
 
     start = time.perf_counter()
     path = run_control(protocol, a.out, teacher=Path(teacher), tree=tree)

@@ -45,16 +45,20 @@ import numpy as np
 import torch
 from PIL import Image
 
-_HERE = Path(__file__).resolve().parent
-_ROOT = _HERE.parent
-_TRAIN = _ROOT / "examples" / "train_ms2.py"
-for _path in (str(_ROOT / "examples"), str(_ROOT), str(_HERE)):
-    if _path not in sys.path:
-        sys.path.insert(0, _path)
+import _examples  # noqa: F401  (examples/ on sys.path: the rgbhs package)
+from rgbhs import build, cli, runtime
+from rgbhs import config as run_config
+from rgbhs.checkpoint import load_checkpoint
+from rgbhs.data import loader as data_loader
+from rgbhs.data.ms2 import MS2Dataset
+from rgbhs.models.config import MSCRFConfig, build_encoder
+from rgbhs.models.mscrf import build_mscrf
+from rgbhs.synthetic import prepare
+from rgbhs.synthetic import teacher as pretraining
+from thermo_distill.weights import load_encoder_weights
 
-import pretrain_teacher  # noqa: E402
-import train_ms2  # noqa: E402
-from mscrf import build_mscrf  # noqa: E402
+_ROOT = Path(__file__).resolve().parent.parent
+_TRAIN = _ROOT / "examples" / "train_ms2.py"
 
 __all__ = ["CONDITIONS", "FRACTIONS", "labelled_tree", "main", "report", "run_study"]
 
@@ -85,8 +89,6 @@ def labelled_tree(root: Path, target: Path, every: int) -> dict[str, Any]:
     marker = target / "labelled_frames.json"
     if marker.is_file():
         return json.loads(marker.read_text())
-    from ms2 import MS2Dataset
-
     samples = MS2Dataset(root, "train", img_size=(16, 16), with_rgb=False).samples
     labelled = set(samples[::every])
     target.mkdir(parents=True, exist_ok=True)
@@ -122,9 +124,9 @@ def labelled_tree(root: Path, target: Path, every: int) -> dict[str, Any]:
 def random_encoder_file(seed: int, path: Path) -> Path:
     """The seed's initial student encoder (``seed_everything(seed)``, then ``build_mscrf`` as ``train_ms2`` does)."""
     if not path.is_file():
-        args = train_ms2.resolve_args(train_ms2.build_parser().parse_args(["--synthetic", "--seed", str(seed)]))
-        train_ms2.seed_everything(seed)
-        model = build_mscrf(train_ms2.model_config(args))
+        args = cli.resolve_args(cli.build_parser().parse_args(["--synthetic", "--seed", str(seed)]))
+        runtime.seed_everything(seed)
+        model = build_mscrf(build.model_config(args))
         path.parent.mkdir(parents=True, exist_ok=True)
         torch.save({k: v.clone() for k, v in model.encoder.state_dict().items()}, path)
     return path
@@ -156,19 +158,18 @@ def run_argv(
 def student_alignment(output: Path, root: Path, teacher: Path, seed: int) -> dict[str, Any]:
     """Linear CKA and cosine per block between the trained student (``student.pt``, on thermal) and the teacher (on
     RGB) on each test set: how close the run's encoder came to the teacher (``proxy_study.alignment``)."""
-    from mscrf import MSCRFConfig, build_encoder, load_encoder_weights
     from proxy_study import alignment
 
-    ckpt = train_ms2.load_checkpoint(output / "student.pt")
+    ckpt = load_checkpoint(output / "student.pt")
     model = build_mscrf(MSCRFConfig.from_dict(ckpt["model_config"]))
     model.load_state_dict(ckpt["model"])
-    config = pretrain_teacher.TeacherConfig()
+    config = pretraining.TeacherConfig()
     teacher_encoder = build_encoder(config.backbone, img_size=model.config.img_size, **dict(config.encoder_kwargs))
     load_encoder_weights(teacher_encoder, teacher)
-    args = train_ms2.resolve_args(train_ms2.build_parser().parse_args(["--synthetic", "--seed", str(seed)]))
+    args = cli.resolve_args(cli.build_parser().parse_args(["--synthetic", "--seed", str(seed)]))
     tests = {}
-    for split, _ in train_ms2.TEST_SPLITS:
-        ds = train_ms2.make_dataset(args, root, split, train=False, with_rgb=True)
+    for split, _ in run_config.TEST_SPLITS:
+        ds = data_loader.make_dataset(args, root, split, train=False, with_rgb=True)
         items = [ds[i] for i in range(len(ds))]
         tests[split] = {k: torch.stack([it[k] for it in items]) for k in ("thermal", "rgb", "confidence")}
     return alignment(model.encoder, teacher_encoder, tests)
@@ -214,8 +215,8 @@ def default_protocol() -> dict[str, Any]:
         "fractions": list(FRACTIONS),
         "seeds": [0, 1, 2],
         "extra_flags": [],  # train_ms2.py flags added to every run (none: the main job's configuration)
-        "teacher": pretrain_teacher.TeacherConfig().to_dict(),
-        "frames": dict(train_ms2.SYNTHETIC_FRAMES),
+        "teacher": pretraining.TeacherConfig().to_dict(),
+        "frames": dict(prepare.SYNTHETIC_FRAMES),
     }
 
 
@@ -240,11 +241,11 @@ def run_study(
     data = json.loads(path.read_text()) if path.is_file() else {"protocol": dict(protocol), "runs": {}, "trees": {}}
     if data["protocol"] != dict(protocol):
         raise ValueError(f"{path} holds another protocol ({data['protocol']}); give another --out or delete it")
-    rt = train_ms2.Runtime()
+    rt = runtime.Runtime()
     roots: dict[int, Path] = {}
     for seed in protocol["seeds"]:
-        args = train_ms2.resolve_args(train_ms2.build_parser().parse_args(["--synthetic", "--seed", str(seed)]))
-        roots[seed] = train_ms2.prepare_synthetic(args, rt, frames=protocol["frames"])
+        args = cli.resolve_args(cli.build_parser().parse_args(["--synthetic", "--seed", str(seed)]))
+        roots[seed] = prepare.prepare_synthetic(args, rt, frames=protocol["frames"])
     jobs = []
     for fraction in sorted(protocol["fractions"]):
         for seed in protocol["seeds"]:
@@ -495,8 +496,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         teacher = a.teacher
         protocol["teacher"] = {"file": str(a.teacher)}
     else:
-        config = pretrain_teacher.TeacherConfig.from_dict(protocol["teacher"])
-        teacher, _ = pretrain_teacher.cached_teacher(config, train_ms2.SYNTHETIC_TEACHER_CACHE)
+        config = pretraining.TeacherConfig.from_dict(protocol["teacher"])
+        teacher, _ = pretraining.cached_teacher(config, prepare.SYNTHETIC_TEACHER_CACHE)
     start = time.perf_counter()
     path = run_study(
         protocol, a.out, teacher=Path(teacher).resolve(), parallel=a.parallel, threads=a.threads, order=a.order

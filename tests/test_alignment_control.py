@@ -14,17 +14,13 @@ or positions, a zero loss) leaves the student at chance and fails the test.
 from __future__ import annotations
 
 import math
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 from torch.utils.data import DataLoader
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
-
-import alignment_control  # noqa: E402
-from mscrf import build_encoder  # noqa: E402
+import alignment_control
+from rgbhs.models.config import build_encoder
 
 H, W, P = 48, 64, 16  # 3 x 4 patches
 KW = {"embed_dim": 32, "depth": 2, "num_heads": 2}
