@@ -42,6 +42,18 @@ def _json_object(text: str) -> dict[str, Any]:
     return value
 
 
+def _fraction(text: str) -> float:
+    """argparse type of --labelled-fraction: a number in (0, 1] or a ratio ``a/b`` such as ``1/16``."""
+    try:
+        top, _, bottom = text.partition("/")
+        value = float(top) / float(bottom) if bottom else float(top)
+    except (ValueError, ZeroDivisionError):
+        raise argparse.ArgumentTypeError(f"expected a fraction such as 0.25 or 1/16, got {text!r}") from None
+    if not 0.0 < value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a fraction in (0, 1] such as 0.25 or 1/16, got {text!r}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command line; every flag whose default depends on --synthetic/--mode/--resume parses to None."""
     p = argparse.ArgumentParser(
@@ -93,6 +105,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="--synthetic: skip the second run, the same network from the same initialization without the teacher",
     )
     g.add_argument("--depth-folder", default=None, help="ground-truth folder under proj_depth/<seq>/thr/")
+    g.add_argument(
+        "--labelled-fraction",
+        type=_fraction,
+        default=None,
+        help="pair-rich, label-scarce training: only this fraction of the training frames keeps its depth (evenly "
+        "spaced in the reader's order: 1/16 keeps frames 0, 16, 32, ... of the split); the alignment still sees "
+        "every RGB-thermal pair, validation and tests are unchanged. A number or a ratio such as 1/16 [1]",
+    )
+    g.add_argument(
+        "--labelled-frames",
+        type=Path,
+        default=None,
+        help="pair-rich, label-scarce training: a text file of the training frames that keep their depth, one "
+        "'SEQUENCE FRAME' a line (e.g. '_2021-08-02-10-27-41 000016'; '#' starts a comment); the other training "
+        "frames are seen by the alignment only",
+    )
     g.add_argument("--img-size", type=int, nargs=2, default=None, metavar=("H", "W"), help="input size [256 640]")
     g.add_argument(
         "--workers",
@@ -333,6 +361,16 @@ def _validate(a: argparse.Namespace) -> None:
             f"--lambda-map {weights[0]}, --lambda-cos {weights[1]} and --lambda-kl {weights[2]} leave no alignment "
             "term (the teacher would run for nothing): use --no-distill for the baseline",
         )
+    need(
+        0.0 < a.labelled_fraction <= 1.0,
+        f"--labelled-fraction must be in (0, 1] (1/16, 0.25...), got {a.labelled_fraction}",
+    )
+    need(
+        a.labelled_frames is None or a.labelled_fraction == 1.0,
+        f"--labelled-frames and --labelled-fraction {a.labelled_fraction:g} exclude each other: give one",
+    )
+    if a.labelled_frames is not None and not Path(a.labelled_frames).is_file():
+        raise FileNotFoundError(f"--labelled-frames: no such file: {a.labelled_frames}")
     if a.eval_only:
         need(a.checkpoint is not None, "--eval-only needs --checkpoint PATH (student.pt, best.pt or last.pt)")
         need(a.resume is None, "--eval-only and --resume exclude each other")

@@ -97,6 +97,8 @@ RESTORED = (
     "teacher_weights_prefix",
     "pretrained",
     "num_vis",
+    "labelled_fraction",
+    "labelled_frames",
 )
 
 
@@ -114,6 +116,7 @@ PLAIN_DEFAULTS: dict[str, Any] = {
     "verification": "weight",
     "seed": 0,
     "num_vis": 4,
+    "labelled_fraction": 1.0,
     "preprocess": "worker",
     "synthetic": False,
     "pretrained": False,

@@ -26,6 +26,7 @@ from rgbhs.checkpoint import (
 )
 from rgbhs.cli import build_parser
 from rgbhs.config import alignment_lambdas, write_resolved_config
+from rgbhs.data.labels import LabelledSubset, labelled_indices
 from rgbhs.data.loader import device_batch, make_dataset, make_loader
 from rgbhs.evaluate import check_finite_metrics, check_has_ground_truth, evaluate, evaluate_tests
 from rgbhs.log import SMALL_ALIGNMENT_SHARE, Logger, alignment_share, loss_terms, progress, progress_fields
@@ -110,6 +111,9 @@ def train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None,
         write_resolved_config(args, build_parser(), output_dir / "config.yaml")
 
     train_set = make_dataset(args, root, "train", train=True, with_rgb=distill)
+    labelled = labelled_indices(args, train_set.samples)
+    if labelled is not None:  # pair-rich, label-scarce: every pair aligned, the depth of the labelled frames only
+        train_set = LabelledSubset(train_set, labelled)
     val_set = make_dataset(args, root, "val", train=False, with_rgb=False)
     per_rank = len(train_set) // rt.world
     if per_rank < args.batch_size:
@@ -171,7 +175,9 @@ def train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None,
         f"{'RGB-HS' if distill else 'MSCRF (no distillation)'} {args.mode}: student {model.config.encoder} "
         f"({sum(p.numel() for p in model.parameters()) / 1e6:.2f} M params), "
         + (f"teacher {args.teacher_backbone}, layers {list(hs.layers)} -> {list(hs.teacher_layers)}, " if hs else "")
-        + f"{h}x{w}, {len(train_set)} train / {len(val_set)} val images, {steps_per_epoch} steps x {args.epochs} "
+        + f"{h}x{w}, {len(train_set)} train"
+        + (f" ({len(labelled)} of them with depth, the alignment on all)" if labelled is not None else "")
+        + f" / {len(val_set)} val images, {steps_per_epoch} steps x {args.epochs} "
         f"epochs, batch {args.batch_size} x {rt.world} process(es), {rt.device}, {args.workers} loader worker(s) a "
         f"process (preprocessing on the {'device' if args.preprocess == 'device' else 'workers'}, PNGs decoded by "
         f"{train_set.png_decoder}); output {output_dir}"
