@@ -7,6 +7,7 @@ No test pretrains the real teacher: the teacher runs here are 8-image, 1-epoch o
 from __future__ import annotations
 
 import contextlib
+import importlib
 import io
 import json
 from pathlib import Path
@@ -121,6 +122,47 @@ def test_cached_teacher_reuses_and_rebuilds(tiny_teacher: dict, tmp_path: Path, 
     assert len(calls) == 1  # reused
     pretraining.cached_teacher(config, tmp_path, rebuild=True, log=lambda *a: None)
     assert len(calls) == 2
+
+
+def test_cache_key_follows_the_code_that_renders_and_trains_the_teacher(
+    tiny_teacher: dict, tmp_path: Path, monkeypatch
+) -> None:
+    """Issue 19: a changed renderer or training must not reuse a teacher of the old code. Each module of
+    ``TEACHER_SOURCES`` in turn is replaced by an edited copy of its file: the key changes; back, it is the same."""
+    config = pretraining.TeacherConfig(**TINY)
+    key = config.key()
+    assert (
+        "rgbhs.synthetic.render" in pretraining.TEACHER_SOURCES
+        and "rgbhs.synthetic.teacher" in pretraining.TEACHER_SOURCES
+    )
+    for name in pretraining.TEACHER_SOURCES:
+        module = importlib.import_module(name)
+        edited = tmp_path / f"{name}.py"
+        edited.write_text(Path(module.__file__).read_text() + "\n# an edit\n")
+        with monkeypatch.context() as patch:
+            patch.setattr(module, "__file__", str(edited))
+            assert config.key() != key, name
+        assert config.key() == key
+    # The cache follows the key: a teacher of the old renderer is not reused, the new one is pretrained.
+    calls = []
+
+    def fake(cfg, path, *, log):
+        calls.append(Path(path))
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_bytes(tiny_teacher["path"].read_bytes())
+        side = {**tiny_teacher["result"], "config": cfg.to_dict()}
+        Path(path).with_suffix(".json").write_text(json.dumps(side))
+        return side
+
+    monkeypatch.setattr(pretraining, "pretrain_teacher", fake)
+    old, _ = pretraining.cached_teacher(config, tmp_path / "cache", log=lambda *a: None)
+    render = importlib.import_module("rgbhs.synthetic.render")
+    changed = tmp_path / "render_changed.py"
+    changed.write_text(Path(render.__file__).read_text().replace("0.35 + 0.75 * np.clip", "0.30 + 0.75 * np.clip"))
+    assert changed.read_text() != Path(render.__file__).read_text()  # the day shading of the RGB renderer changed
+    monkeypatch.setattr(render, "__file__", str(changed))
+    new, _ = pretraining.cached_teacher(config, tmp_path / "cache", log=lambda *a: None)
+    assert new != old and calls == [old, new]
 
 
 def _tiny_synthetic(root: Path, out: Path, cache: Path, *extra: str) -> list[str]:

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hashlib
+import importlib
 import json
 import math
 import os
@@ -50,7 +51,20 @@ from rgbhs.synthetic.render import render_rgb
 from rgbhs.synthetic.scene import CONDITIONS, cast_rays, make_rig, sample_scene
 from thermo_distill.metrics import depth_metrics
 
-TEACHER_FORMAT = 1  # part of the cache key: bump when the corpus or the objective changes
+TEACHER_FORMAT = 1  # part of the cache key, with the configuration and the source of TEACHER_SOURCES
+# The modules whose code decides the teacher file: the world it is rendered from (scene, render), the corpus, the
+# objective and the loop (this module), the RGB resize and normalization (transforms), the encoder and the loss.
+# Their source is hashed into the cache key (teacher_code_digest), so that a changed renderer or training gives a
+# new teacher instead of reusing a stale one. Whole files: an unrelated edit in one of them costs one pretraining
+# (about 2 minutes), never a stale teacher.
+TEACHER_SOURCES = (
+    "rgbhs.synthetic.scene",
+    "rgbhs.synthetic.render",
+    "rgbhs.synthetic.teacher",
+    "rgbhs.data.transforms",
+    "rgbhs.models.config",
+    "rgbhs.models.losses",
+)
 
 
 # A tag in the scene seeds that no thermal split can produce (write_synthetic_ms2 seeds frames with
@@ -111,14 +125,31 @@ class TeacherConfig:
         return cls(**d)
 
     def key(self) -> str:
-        """A short hash of the configuration and ``TEACHER_FORMAT``: same key, same teacher file."""
-        text = json.dumps({"format": TEACHER_FORMAT, **self.to_dict()}, sort_keys=True)
+        """A short hash of the configuration, ``TEACHER_FORMAT`` and the code that renders and trains the teacher
+        (:func:`teacher_code_digest`): same key, same teacher file."""
+        text = json.dumps({"format": TEACHER_FORMAT, "code": teacher_code_digest(), **self.to_dict()}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:12]
 
     @property
     def rgb_size(self) -> tuple[int, int]:
         h, w = self.img_size
         return h, int(round(w * 1.2))  # as train_ms2.prepare_synthetic renders the RGB of the thermal tree
+
+
+def teacher_code_digest(modules: Sequence[str] = TEACHER_SOURCES) -> str:
+    """SHA-256 of the source files of ``modules`` (imported by name), in order, each with its name.
+
+    Example:
+        >>> len(teacher_code_digest()), teacher_code_digest() == teacher_code_digest(("rgbhs.synthetic.scene",))
+        (64, False)
+    """
+    digest = hashlib.sha256()
+    for name in modules:
+        source = getattr(importlib.import_module(name), "__file__", None)
+        if source is None:
+            raise ValueError(f"teacher_code_digest: module {name!r} has no source file to hash")
+        digest.update(name.encode() + b"\0" + Path(source).read_bytes() + b"\0")
+    return digest.hexdigest()
 
 
 def render_corpus(
@@ -260,6 +291,7 @@ def _pretrain(config: TeacherConfig, output: Path, log: Callable[..., None]) -> 
     result = {
         "config": config.to_dict(),
         "key": config.key(),
+        "code": teacher_code_digest(),
         "quality": quality,
         "train_loss": [losses[0], losses[-1]],
         "seconds": {"render": render_s, "train": train_s, "total": time.perf_counter() - start},
@@ -292,7 +324,10 @@ def cached_teacher(
                 f"{q['night']['abs_rel']:.3f}, rain {q['rain']['abs_rel']:.3f}; --rebuild-teacher trains it again)"
             )
             return path, info
-    log(f"synthetic RGB teacher: pretraining it (cached as {path}; key = hash of its configuration)")
+    log(
+        f"synthetic RGB teacher: pretraining it (cached as {path}; key = hash of its configuration and of the code "
+        "that renders and trains it)"
+    )
     return path, pretrain_teacher(config, path, log=log)
 
 
