@@ -197,6 +197,9 @@ def test_synthetic_uses_the_cached_teacher_and_prints_the_comparison(
     assert ours["avg"]["abs_rel"] != base["avg"]["abs_rel"]  # two runs, not one printed twice
     diff_row = next(line for line in stdout.splitlines() if line.startswith("Avg ") and "|" in line)
     assert f"{ours['avg']['abs_rel'] - base['avg']['abs_rel']:+.3f}" in diff_row
+    # Issue 19: the difference is never printed alone; this tiny configuration has no measured seed spread.
+    spread_line = next(line for line in stdout.splitlines() if line.startswith("No seed spread is known"))
+    assert "it differs in" in spread_line and "--img-size" in spread_line and "--epochs" in spread_line
     # Both runs' students started from the teacher's encoder: their first logged depth losses are equal (same
     # init, same first batch); a random encoder would differ.
     first = [

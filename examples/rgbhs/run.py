@@ -38,10 +38,11 @@ import torch.distributed as dist
 
 from rgbhs.build import check_backbones, model_config
 from rgbhs.checkpoint import load_checkpoint, plain_value
-from rgbhs.cli import parse_command_line, resolve_args
+from rgbhs.cli import build_parser, parse_command_line, resolve_args
 from rgbhs.evaluate import check_finite_metrics, evaluate_tests
 from rgbhs.profiling import load_model, profile_run
 from rgbhs.runtime import Runtime, init_runtime, seed_everything
+from rgbhs.spread import MEASURED_SPREAD, configuration_differences, spread_sentence
 from rgbhs.synthetic.prepare import prepare_synthetic, synthetic_teacher
 from rgbhs.tables import format_comparison, report_results
 from rgbhs.train import train
@@ -161,3 +162,14 @@ def _compare_without_teacher(args: argparse.Namespace, rt: Runtime, root: Path) 
             "\n" + format_comparison(ours, theirs, f"RGB-HS ({mode})", f"no teacher ({mode})"),
             flush=True,
         )
+        print("\n" + _spread_lines(args, ours["avg"]["abs_rel"] - theirs["avg"]["abs_rel"]), flush=True)
+
+
+def _spread_lines(args: argparse.Namespace, difference: float) -> str:
+    """This run's difference beside the seed spread measured for its configuration (rgbhs.spread), if any."""
+    fraction = float(args.labelled_fraction)
+    reference = resolve_args(build_parser().parse_args(["--synthetic"]))
+    setting = "" if fraction == 1.0 else f", {fraction:g} of the training frames labelled"
+    measured = MEASURED_SPREAD.get(round(fraction, 6))
+    differences = configuration_differences(args, reference)
+    return spread_sentence(difference, measured, differences=differences, setting=setting)
