@@ -90,6 +90,9 @@ CONDITIONS: dict[str, tuple[str, str | None, dict[str, Any]]] = {
         {**_ALL, "verification": "scale_teacher"},
     ),
 }
+# The reader's RGB is ImageNet-normalized and its confidence comes with the batch: the wrapper's input contract of
+# the main job (rgbhs.build.build_supervision).
+READER_RGB = {"rgb_input": "normalized", "teacher_normalization": "imagenet"}
 REFERENCE = "teacher_rgb"  # the teacher on RGB: what the teacher knows, probed the same way
 SPLITS = ("test_day", "test_night", "test_rainy", "avg")
 SPLIT_NAMES = {"test_day": "Day", "test_night": "Night", "test_rainy": "Rain", "avg": "Avg"}
@@ -369,7 +372,7 @@ def run_seed(
                 loader,
                 steps=int(protocol["steps"]),
                 lr=float(protocol["lr"]),
-                loss_options=options,
+                loss_options={**options, **READER_RGB},
                 set_epoch=train_set.set_epoch,
             )
             if target == "random":  # how close it came to its own (random) target

@@ -4,8 +4,9 @@ that only the teacher holds into a student that never sees a label.
 No teacher is pretrained and nothing is rendered (seconds on 2 cores): in a toy world every 16 x 16 patch has a
 hidden value z in [0, 1]. The teacher (a random ViT) sees z directly, as the patch's brightness, so its features
 are linear in z; the student sees a grating of random phase and orientation whose *frequency* is z, so that z is not
-a linear function of the student's pixels: a linear probe on a random student, or on one trained toward the same
-ViT seeing noise, learns nothing (chance level), and only an encoder that learned z from its teacher probes well.
+a linear function of the student's pixels: a linear probe on a random student learns nothing (chance level), nor on
+one trained toward the same teacher with the pairs mixed up (each thermal image with another image's teacher
+view: training without the correspondence); only an encoder that learned z from its teacher probes well.
 ``train_by_alignment`` (the benchmark's training, the main job's loss) and ``fit_ridge_probe`` (its probe) are the
 functions under test. A change that stops the transfer (a cut gradient, teacher maps paired with the wrong images
 or positions, a zero loss) leaves the student at chance and fails the test.
@@ -27,8 +28,8 @@ KW = {"embed_dim": 32, "depth": 2, "num_heads": 2}
 
 
 def toy_world(n: int, seed: int) -> dict[str, torch.Tensor]:
-    """``n`` image pairs: ``rgb`` (the teacher's view: z as brightness), ``thermal`` (a grating of frequency z with a
-    random phase and orientation per patch), and ``z`` (n, 3, 4)."""
+    """``n`` image pairs: ``rgb`` (the teacher's view: z as brightness in [0, 1]), ``thermal`` (a grating of frequency
+    z with a random phase and orientation per patch), and ``z`` (n, 3, 4)."""
     g = torch.Generator().manual_seed(seed)
 
     def per_patch(values: torch.Tensor) -> torch.Tensor:
@@ -41,7 +42,7 @@ def toy_world(n: int, seed: int) -> dict[str, torch.Tensor]:
     grating = torch.sin((0.15 + 0.6 * per_patch(z)) * (xx * torch.cos(angle) + yy * torch.sin(angle)) + phase)
     return {
         "thermal": grating[:, None].expand(-1, 3, -1, -1).contiguous(),
-        "rgb": (2 * per_patch(z) - 1)[:, None].expand(-1, 3, -1, -1).contiguous(),
+        "rgb": per_patch(z)[:, None].expand(-1, 3, -1, -1).contiguous(),
         "z": z,
     }
 
@@ -61,18 +62,18 @@ def probe_error(student: torch.nn.Module, labelled: dict, test: dict) -> float:
 
 def aligned_student(train: dict, teacher_sees: str, seed: int = 0, steps: int = 250) -> torch.nn.Module:
     student, teacher = _encoder(seed), _encoder(1000 + seed).requires_grad_(False).eval()
-    rgb = (
-        train["rgb"]
-        if teacher_sees == "z"
-        else torch.randn(train["rgb"].shape, generator=torch.Generator().manual_seed(7))
-    )
+    rgb = train["rgb"]
+    if teacher_sees == "other_z":  # the same teacher images, each paired with another image's thermal view
+        rgb = rgb[torch.randperm(len(rgb), generator=torch.Generator().manual_seed(7))]
     items = [
         {"thermal": t, "rgb": r, "confidence": torch.tensor(1.0)} for t, r in zip(train["thermal"], rgb, strict=True)
     ]
     loader = DataLoader(
         items, batch_size=8, shuffle=True, drop_last=True, generator=torch.Generator().manual_seed(seed)
     )
-    alignment_control.train_by_alignment(student, teacher, loader, steps=steps, lr=3e-3)
+    # The teacher sees rgb as it is (no normalization), a raw image in [0, 1]; the confidence comes with the batch.
+    contract = {"rgb_input": "raw", "max_value": 1.0, "teacher_normalization": None}
+    alignment_control.train_by_alignment(student, teacher, loader, steps=steps, lr=3e-3, loss_options=contract)
     return student
 
 
@@ -98,13 +99,13 @@ def test_patch_targets_and_the_ridge_probe_recover_a_linear_map() -> None:
 def test_alignment_alone_transfers_what_only_the_teacher_knows(one_thread: None) -> None:
     train, test = toy_world(96, 0), toy_world(48, 1)
     labelled = {k: v[:16] for k, v in train.items()}  # the probe's 16 labelled images
-    chance = float(test["z"].double().std())  # predicting the mean: 0.29
+    chance = float(test["z"].double().std())  # predicting the mean: 0.286
     random_init = probe_error(_encoder(0), labelled, test)
-    toward_noise = probe_error(aligned_student(train, "noise"), labelled, test)
+    mixed_up = probe_error(aligned_student(train, "other_z"), labelled, test)
     toward_z = probe_error(aligned_student(train, "z"), labelled, test)
-    # Measured (seed 0, one thread): chance 0.286, random 0.287, toward the noise-seeing teacher 0.287, toward the
-    # z-seeing teacher 0.170 (students of seeds 1 and 2: 0.150 and 0.217). Cutting the student's gradient (its maps
-    # detached, with or without a graph-connected zero) or pairing each thermal image with the next one's teacher
-    # maps left the student at 0.287: the test failed each time (docs/alignment_study.md).
-    assert random_init > 0.95 * chance and toward_noise > 0.95 * chance, (chance, random_init, toward_noise)
-    assert toward_z < 0.8 * chance, (chance, random_init, toward_noise, toward_z)
+    # Measured (seed 0, one thread): chance 0.286, random 0.287, pairs mixed up 0.287, toward the z-seeing teacher
+    # 0.160 (students of seeds 1 and 2: 0.121 and 0.093; mixed up: 0.362 and 0.287). Cutting the student's gradient
+    # (its maps detached, with or without a graph-connected zero) or pairing each thermal image with the next one's
+    # teacher maps inside the wrapper left the student at chance: the test failed each time (docs/alignment_study.md).
+    assert random_init > 0.95 * chance and mixed_up > 0.95 * chance, (chance, random_init, mixed_up)
+    assert toward_z < 0.7 * chance, (chance, random_init, mixed_up, toward_z)
