@@ -18,12 +18,12 @@ def _resolve(*argv: str):
 def test_within_and_outside_the_spread() -> None:
     std = statistics.stdev(MEASURED["per_seed"])  # 0.00225
     inside = spread.spread_sentence(+0.002, MEASURED)
-    assert "RGB-HS - no teacher): +0.002" in inside
+    assert "RGB-HS - no teacher): +0.0020" in inside
     assert f"mean -0.0042, std {std:.4f} (seed 0: -0.0040, 1: -0.0065, 2: -0.0020)" in inside
     assert "the teacher helped on every seed" in inside  # |mean| > std, all negative: the first study's rule
-    assert "within the seed spread (|+0.002| <= 2 x 0.002 = 0.005): one run cannot tell" in inside
+    assert "within the seed spread (|+0.0020| <= 2 x 0.0023 = 0.0045): one run cannot tell" in inside
     outside = spread.spread_sentence(-0.010, MEASURED)
-    assert "outside the seed spread (|-0.010| > 2 x 0.002 = 0.005): larger than seed noise" in outside
+    assert "outside the seed spread (|-0.0100| > 2 x 0.0023 = 0.0045): larger than seed noise" in outside
     mixed = {**MEASURED, "per_seed": [-0.004, +0.003, -0.001]}
     text = spread.spread_sentence(+0.020, mixed)
     assert "not distinguishable from zero" in text and "unusual for this configuration" in text

@@ -16,7 +16,14 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 # labelled fraction -> the measured paired differences (RGB-HS - no teacher, Avg test AbsRel) by seed.
-MEASURED_SPREAD: dict[float, dict[str, Any]] = {}
+MEASURED_SPREAD: dict[float, dict[str, Any]] = {
+    # F - B at fraction 1 of benchmarks/label_scarce_study.py: the main job's own configuration, seeds 0-2.
+    1.0: {
+        "per_seed": [+0.002332, -0.001017, +0.000618],
+        "seeds": [0, 1, 2],
+        "source": "docs/alignment_study.md, benchmarks/label_scarce_study.py",
+    },
+}
 
 # Flags that do not change what a --synthetic run trains (paths, logging, loader workers) or that the spread covers
 # (the seed: a spread over seeds is what a new seed falls into).
@@ -64,10 +71,10 @@ def spread_sentence(
 
     Example:
         >>> m = {"per_seed": [-0.004, -0.006, -0.002], "seeds": [0, 1, 2], "source": "docs/x.md"}
-        >>> print(spread_sentence(-0.002, m).splitlines()[-1][:58])
-        This difference is within the seed spread (|-0.002| <= 2 x
+        >>> print(spread_sentence(-0.002, m).splitlines()[-1][:59])
+        This difference is within the seed spread (|-0.0020| <= 2 x
     """
-    head = f"Avg AbsRel difference of this run (RGB-HS - no teacher{setting}): {difference:+.3f}."
+    head = f"Avg AbsRel difference of this run (RGB-HS - no teacher{setting}): {difference:+.4f}."
     if measured is None or differences:
         why = f"it differs in {', '.join(differences)}" if differences else "none was measured for it"
         return (
@@ -85,19 +92,19 @@ def spread_sentence(
     )
     lines = [
         head,
-        f"The same difference measured over {len(values)} seeds of exactly this configuration ({measured['source']}): "
-        f"mean {mean:+.4f}, std {std:.4f} (seed {seeds}); {effect}.",
+        f"The same difference measured over {len(values)} seeds of exactly this configuration ({measured['source']}):",
+        f"  mean {mean:+.4f}, std {std:.4f} (seed {seeds}): {effect}.",
     ]
     bound = 2 * std
     if abs(difference) <= bound:
         lines.append(
-            f"This difference is within the seed spread (|{difference:+.3f}| <= 2 x {std:.3f} = {bound:.3f}): one run "
+            f"This difference is within the seed spread (|{difference:+.4f}| <= 2 x {std:.4f} = {bound:.4f}): one run "
             "cannot tell whether the teacher helps."
         )
     else:
         verdict = "larger than seed noise" if consistent else "unusual for this configuration; try another --seed"
         lines.append(
-            f"This difference is outside the seed spread (|{difference:+.3f}| > 2 x {std:.3f} = {bound:.3f}): "
+            f"This difference is outside the seed spread (|{difference:+.4f}| > 2 x {std:.4f} = {bound:.4f}): "
             f"{verdict}."
         )
     return "\n".join(lines)
