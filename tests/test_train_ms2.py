@@ -34,6 +34,7 @@ from rgbhs import run as train_ms2
 from rgbhs import train as training
 from rgbhs.data import loader, png
 from rgbhs.data.ms2 import MS2Dataset
+from rgbhs.data.transforms import normalize_rgb
 from rgbhs.models.config import MSCRFConfig
 from rgbhs.models.mscrf import MSCRF, MSCRFStereo, build_mscrf
 from rgbhs.synthetic import prepare
@@ -664,3 +665,194 @@ def test_synthetic_tree_is_cached_by_its_spec_and_writer(tmp_path: Path, capsys:
     args.seed = 1
     other = prepare.prepare_synthetic(args, rt, frames=frames)
     assert other != root and other.parent == root.parent
+
+
+# --------------------------------------------------------------------------------------------------- precision
+
+
+def _no_bf16_gpu(monkeypatch: pytest.MonkeyPatch, bf16: bool) -> None:
+    """Make resolve_args see a CUDA device, with or without bfloat16 (nothing runs on it)."""
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: bf16)
+
+
+def test_amp_and_teacher_dtype_resolve_per_device(monkeypatch: pytest.MonkeyPatch) -> None:
+    """--amp {bf16,fp16,off,auto}; --amp alone is auto; the default is bf16 only on a CUDA device with bfloat16."""
+    parser = cli.build_parser()
+
+    def resolved(*argv: str) -> tuple[str, str]:
+        args = cli.resolve_args(parser.parse_args(["--synthetic", *argv]))
+        return args.amp, args.teacher_dtype
+
+    # the CPU (this machine): off by default, so that --synthetic prints the numbers it printed before
+    assert resolved() == ("off", "float32")
+    assert resolved("--amp") == ("bf16", "float32")  # as the old switch on the CPU
+    assert resolved("--amp", "auto") == resolved("--amp") and resolved("--amp", "off")[0] == "off"
+    assert resolved("--amp", "fp16", "--teacher-dtype", "bfloat16") == ("fp16", "bfloat16")
+    assert parser.parse_args(["--amp", "--epochs", "3"]).amp == "auto"  # the bare flag does not eat the next one
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--amp", "fp32"])
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--teacher-dtype", "bf16"])
+    with pytest.raises(ValueError, match="no teacher to run"):
+        resolved("--no-distill", "--teacher-dtype", "bfloat16")
+    assert resolved("--no-distill")[1] == "float32"  # the default is no contradiction
+
+    with monkeypatch.context() as m:
+        _no_bf16_gpu(m, bf16=True)  # Ampere or newer
+        assert resolved() == ("bf16", "float32") and resolved("--amp") == ("bf16", "float32")
+        assert resolved("--amp", "fp16")[0] == "fp16" and resolved("--amp", "off")[0] == "off"
+    with monkeypatch.context() as m:
+        _no_bf16_gpu(m, bf16=False)  # e.g. a V100 or T4
+        assert resolved() == ("off", "float32")
+        assert resolved("--amp") == ("fp16", "float32")  # auto falls back to fp16 (with the GradScaler)
+        with pytest.raises(ValueError, match="--amp bf16: .*no bfloat16 support.*--amp fp16"):
+            resolved("--amp", "bf16")
+        with pytest.raises(ValueError, match="--teacher-dtype bfloat16: .*no bfloat16 support"):
+            resolved("--teacher-dtype", "bfloat16")
+
+
+def test_amp_of_config_files_and_of_old_checkpoints(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """A config.yaml of a run before --amp took a value says amp: true/false; checkpoints say True/False in their
+    saved args. Both still resolve: true in a file means --amp (auto); a saved True means what it meant when saved
+    (fp16 + GradScaler on CUDA, bf16 on the CPU), so that a resumed run continues in the same precision."""
+    for text, expected in (("amp: true", "bf16"), ("amp: false", "off"), ("amp: fp16", "fp16"), ("amp: off", "off")):
+        (tmp_path / "run.yaml").write_text(text + "\nsynthetic: true\n")
+        args = cli.resolve_args(cli.parse_command_line(["--config", str(tmp_path / "run.yaml")]))
+        assert args.amp == expected, text
+    (tmp_path / "run.yaml").write_text("amp: fp8\n")
+    with pytest.raises(ValueError, match="amp: expected one of auto, bf16, fp16, off, got 'fp8'"):
+        cli.parse_command_line(["--config", str(tmp_path / "run.yaml")])
+    # The resolved config a run writes reads back as the same precision.
+    args = cli.resolve_args(cli.build_parser().parse_args(["--synthetic", "--amp", "--teacher-dtype", "float16"]))
+    run_config.write_resolved_config(args, cli.build_parser(), tmp_path / "config.yaml")
+    again = cli.resolve_args(cli.parse_command_line(["--config", str(tmp_path / "config.yaml")]))
+    assert (again.amp, again.teacher_dtype) == ("bf16", "float16")
+
+    parser = cli.build_parser()
+
+    def restored(saved_amp: object, *argv: str) -> str:
+        return cli.resolve_args(parser.parse_args(["--synthetic", *argv]), {"amp": saved_amp}).amp
+
+    assert (restored(True), restored(False), restored("fp16"), restored(None)) == ("bf16", "off", "fp16", "off")
+    assert restored(True, "--amp", "off") == "off"  # a flag given again wins over the checkpoint
+    old = {"amp": False, "mode": "mono"}  # no teacher_dtype key: the default
+    assert cli.resolve_args(parser.parse_args(["--synthetic"]), old).teacher_dtype == "float32"
+    with monkeypatch.context() as m:
+        _no_bf16_gpu(m, bf16=True)
+        assert (restored(True), restored(False), restored("bf16")) == ("fp16", "off", "bf16")
+
+
+def _tiny_step_args(*argv: str) -> argparse.Namespace:
+    return cli.resolve_args(
+        cli.build_parser().parse_args(
+            ["--synthetic", "--preset", "tiny", "--img-size", "32", "64", "--teacher-kwargs", TEACHER_KWARGS, *argv]
+        )
+    )
+
+
+def _tiny_batch(batch: int = 2, size: tuple[int, int] = (32, 64)) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    return {
+        "thermal": torch.randn(batch, 3, *size, generator=g),
+        "rgb": normalize_rgb(255.0 * torch.rand(batch, 3, *size, generator=g)),  # as the reader's
+        "confidence": torch.rand(batch, generator=g),
+        "depth": 1.0 + 30.0 * torch.rand(batch, 1, *size, generator=g),
+    }
+
+
+def test_a_bf16_training_step_gives_finite_float32_losses() -> None:
+    """--amp bf16 on the CPU: the encoder's matmuls run in bfloat16, every loss is float32 and finite, the
+    gradients reach the student and the projectors, and the losses stay near the float32 step's."""
+    torch.manual_seed(0)
+    args = _tiny_step_args("--amp", "bf16")
+    device = torch.device("cpu")
+    student = build.build_student(args)
+    teacher = build.build_teacher(args, student.config)
+    hs = build.build_supervision(args, teacher, student)
+    net = build.TrainNet(student, hs, stereo=False).train()
+    batch = _tiny_batch()
+    encoder_dtypes: list[torch.dtype] = []
+    linear = student.encoder.blocks[0].mlp.fc1  # a block's output is float32 (the residual stream), its matmuls not
+    handle = linear.register_forward_hook(lambda m, i, o: encoder_dtypes.append(o.dtype))
+    try:
+        with build.autocast(args, device):
+            losses = net(batch)
+        with torch.no_grad():  # the same weights and batch in float32 (the student's forwards are captured: clear)
+            with build.autocast(_tiny_step_args("--amp", "off"), device):
+                reference = build.TrainNet(student, None, stereo=False)(batch)
+    finally:
+        handle.remove()
+    assert encoder_dtypes == [torch.bfloat16, torch.float32]  # the bf16 step, then the float32 reference
+    assert build.amp_mode(args, device) == "bf16"
+    for name in ("loss", "depth_loss", "distill_loss", "map_loss", "cos_loss", "kl_loss"):
+        assert losses[name].dtype == torch.float32, name
+        assert torch.isfinite(losses[name]), name
+    assert float(losses["distill_loss"].detach()) > 0
+    assert float(losses["depth_loss"].detach()) == pytest.approx(float(reference["depth_loss"]), rel=0.05)
+    losses["loss"].backward()
+    for name, module in (("student", student.encoder), ("projectors", hs)):
+        grads = [p.grad for p in module.parameters() if p.requires_grad]
+        assert grads and all(g is not None and torch.isfinite(g).all() for g in grads), name
+        assert any(float(g.abs().sum()) > 0 for g in grads), name
+    assert all(p.grad is None for p in teacher.parameters())  # frozen
+    hs.remove()
+
+
+def test_fp16_run_keeps_its_grad_scaler_and_old_checkpoints_still_load(mono_run: dict, tmp_path: Path) -> None:
+    """End to end on the CPU: --amp fp16 trains with a GradScaler (its state in last.pt) and saves amp "fp16"; a
+    checkpoint that says amp: False and has no teacher_dtype (written before these flags) evaluates exactly as
+    before. (bf16 runs without a scaler: the same line, ``amp_mode(...) == "fp16"``, checked below.)"""
+    out = tmp_path / "fp16"
+    run(common(mono_run["root"], out, "--amp", "fp16", "--teacher-kwargs", TEACHER_KWARGS))
+    rows = [r for r in read_log(out / "log.jsonl") if r["type"] == "train"]
+    assert rows and all(math.isfinite(r["loss"]) and math.isfinite(r["distill_loss"]) for r in rows)
+    last = torch.load(out / "last.pt", map_location="cpu", weights_only=True)
+    assert last["args"]["amp"] == "fp16" and last["args"]["teacher_dtype"] == "float32"
+    assert last["scaler"] is not None and last["scaler"]["scale"] > 0
+    cpu = torch.device("cpu")
+    assert [build.amp_mode(argparse.Namespace(amp=a), cpu) for a in ("bf16", "off", True, None)] == [
+        "bf16", "off", "bf16", "off"]  # fmt: skip
+
+    old = torch.load(mono_run["out"] / "best.pt", map_location="cpu", weights_only=True)
+    assert old["args"]["amp"] == "off" and old["scaler"] is None
+    old["args"]["amp"] = False
+    del old["args"]["teacher_dtype"]
+    torch.save(old, tmp_path / "old.pt")
+    run(["--eval-only", "--checkpoint", str(tmp_path / "old.pt"), "--data-root", str(mono_run["root"]),
+         "--output-dir", str(tmp_path / "eval"), "--num-vis", "0"])  # fmt: skip
+    expected = json.loads((mono_run["out"] / "metrics.json").read_text())
+    got = json.loads((tmp_path / "eval" / "metrics_old.json").read_text())
+    for split in expected:
+        assert got[split] == pytest.approx(expected[split], rel=1e-6, abs=1e-9), split
+
+
+def test_teacher_in_bf16_while_the_losses_stay_float32() -> None:
+    """--teacher-dtype bfloat16: the teacher's blocks compute in bfloat16 (no autocast), the alignment losses are
+    float32 and finite, and the student's gradient is finite."""
+    torch.manual_seed(0)
+    args = _tiny_step_args("--teacher-dtype", "bfloat16")
+    student = build.build_student(args)
+    teacher = build.build_teacher(args, student.config)
+    hs = build.build_supervision(args, teacher, student)
+    assert hs.teacher_dtype is torch.bfloat16
+    assert {p.dtype for p in teacher.parameters()} == {torch.bfloat16}  # cast once: half the teacher's memory
+    assert {p.dtype for p in student.parameters()} == {torch.float32}
+    seen: list[torch.dtype] = []
+    handle = teacher.blocks[0].register_forward_hook(lambda m, i, o: seen.append(o.dtype))
+    try:
+        losses = build.TrainNet(student, hs, stereo=False).train()(_tiny_batch())
+    finally:
+        handle.remove()
+    assert seen == [torch.bfloat16]
+    for name in ("distill_loss", "map_loss", "cos_loss", "kl_loss", "loss"):
+        assert losses[name].dtype == torch.float32 and torch.isfinite(losses[name]), name
+    losses["loss"].backward()
+    grads = [p.grad for p in student.encoder.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+    assert all(p.grad is None for p in teacher.parameters())
+    hs.remove()
+    # float32 (the default) passes None: the teacher as built, the path of every run before the flag
+    default = build.build_supervision(_tiny_step_args(), build.build_teacher(args, student.config), student)
+    assert default.teacher_dtype is None
+    default.remove()

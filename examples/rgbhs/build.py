@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from rgbhs.config import alignment_lambdas
+from rgbhs.config import alignment_lambdas, amp_dtype, device_supports_bf16, resolve_amp, teacher_dtype
 from rgbhs.models.config import MSCRFConfig, build_encoder
 from rgbhs.models.losses import mono_stereo_loss, silog_loss
 from rgbhs.models.mscrf import build_mscrf
@@ -88,6 +88,10 @@ def build_teacher(args: argparse.Namespace, student_config: MSCRFConfig) -> nn.M
 
 
 def build_supervision(args: argparse.Namespace, teacher: nn.Module, student: nn.Module) -> HierarchicalSupervision:
+    """The wrapper of the run's flags. ``--teacher-dtype`` other than float32 is the wrapper's ``teacher_dtype``:
+    the teacher's forward in that dtype, the alignment losses in float32 as ever."""
+    name = getattr(args, "teacher_dtype", None) or "float32"
+    dtype = None if name == "float32" else teacher_dtype(name)  # None: the teacher as built (float32), as before
     try:
         return HierarchicalSupervision(
             teacher,
@@ -100,6 +104,7 @@ def build_supervision(args: argparse.Namespace, teacher: nn.Module, student: nn.
             # unnormalized image): declared, so the wrapper neither normalizes it again nor scores it as raw.
             rgb_input="normalized",
             teacher_normalization="imagenet",
+            teacher_dtype=dtype,
         )
     except ValueError as error:
         raise ValueError(f"cannot build the hierarchical supervision (--align-layers, lambdas...): {error}") from error
@@ -146,10 +151,17 @@ def unwrap(model: nn.Module) -> nn.Module:
 
 
 def autocast(args: argparse.Namespace, device: torch.device) -> contextlib.AbstractContextManager:
-    if not args.amp:
+    """The autocast context of ``args.amp`` on ``device`` (a null context for ``"off"``). ``args.amp`` is resolved
+    by ``rgbhs.cli.resolve_args``; an unresolved value (None, True/False, ``"auto"``) is resolved the same way."""
+    dtype = amp_dtype(amp_mode(args, device))
+    if dtype is None:
         return contextlib.nullcontext()
-    dtype = torch.float16 if device.type == "cuda" else torch.bfloat16
     return torch.autocast(device_type=device.type, dtype=dtype)
+
+
+def amp_mode(args: argparse.Namespace, device: torch.device) -> str:
+    """``"bf16"``, ``"fp16"`` or ``"off"``: ``args.amp`` resolved for ``device`` (as ``rgbhs.config.resolve_amp``)."""
+    return resolve_amp(getattr(args, "amp", None), device.type, bf16_supported=device_supports_bf16(device.type))
 
 
 def check_backbones(args: argparse.Namespace) -> None:

@@ -17,10 +17,15 @@ from rgbhs.config import (
     REAL_DEFAULTS,
     RESTORED,
     SYNTHETIC_CONFIG,
+    TEACHER_DTYPE_CHOICES,
     VERIFICATION_CHOICES,
     alignment_lambdas,
+    amp_choice,
     apply_config,
+    device_supports_bf16,
     read_config_file,
+    resolve_amp,
+    restored_amp,
 )
 from rgbhs.data.loader import WORKERS_CAP
 from rgbhs.data.ms2 import PREPROCESS_CHOICES
@@ -171,7 +176,23 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--lr", type=float, default=None, help="AdamW learning rate [1e-4]")
     g.add_argument("--weight-decay", type=float, default=None, help="AdamW weight decay [0.01, torch's default]")
     g.add_argument("--max-steps", type=int, default=None, help="at most this many batches an epoch [5000]")
-    g.add_argument("--amp", action="store_true", default=None, help="autocast: bf16 on CPU, fp16 + GradScaler on CUDA")
+    g.add_argument(
+        "--amp",
+        type=amp_choice,
+        nargs="?",
+        const="auto",
+        default=None,
+        metavar="{bf16,fp16,off,auto}",
+        help="mixed precision: bf16 autocast, fp16 autocast with a GradScaler, or off; --amp alone (auto) is bf16 "
+        "where the device has bfloat16 (the CPU, CUDA from Ampere on), else fp16 [bf16 on CUDA with bfloat16, "
+        "else off]",
+    )
+    g.add_argument(
+        "--teacher-dtype",
+        choices=TEACHER_DTYPE_CHOICES,
+        default=None,
+        help="dtype of the frozen RGB teacher's weights and forward; the alignment losses stay float32 [float32]",
+    )
     g.add_argument("--seed", type=int, default=None, help="seed of everything (init, sampling, augmentation) [0]")
     g.add_argument("--log-every", type=int, default=None, help="log the training losses every N steps [10]")
     g = p.add_argument_group("hierarchical supervision (paper Eq. 2-12)")
@@ -241,6 +262,8 @@ def resolve_args(args: argparse.Namespace, saved: Mapping[str, Any] | None = Non
                 continue  # an explicit dataset wins over the synthetic one the checkpoint was trained on
             if getattr(out, key, None) is None and key in saved and saved[key] is not None:
                 value = saved[key]
+                if key == "amp":
+                    value = restored_amp(value, _device_type())
                 setattr(out, key, Path(value) if key == "teacher_weights" else value)
     for key, value in PLAIN_DEFAULTS.items():
         if getattr(out, key) is None:
@@ -260,6 +283,10 @@ def resolve_args(args: argparse.Namespace, saved: Mapping[str, Any] | None = Non
     out.img_size = tuple(int(s) for s in out.img_size)
     if out.align_layers is not None:
         out.align_layers = [int(i) for i in out.align_layers]
+    device_type = _device_type()
+    bf16 = device_supports_bf16(device_type)
+    out.amp = resolve_amp(out.amp, device_type, bf16_supported=bf16)
+    _validate_precision(out, device_type, bf16)
     _validate(out)
     return out
 
@@ -281,6 +308,30 @@ def _check_resume_flags(args: argparse.Namespace, saved: Mapping[str, Any]) -> N
                 f"--{key.replace('_', '-')} {normalized} with --resume: {args.resume} was trained with "
                 f"{saved[key]}; the architecture of a resumed run cannot change (start a new run instead)"
             )
+
+
+def _device_type() -> str:
+    """The device type this process will train on, as rgbhs.runtime.init_runtime picks it."""
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def _validate_precision(a: argparse.Namespace, device_type: str, bf16_supported: bool) -> None:
+    """--amp / --teacher-dtype that this device or this run cannot honour."""
+    if not bf16_supported:
+        if a.amp == "bf16":
+            raise ValueError(
+                f"--amp bf16: this {device_type} device has no bfloat16 support (torch.cuda.is_bf16_supported() is "
+                "False); use --amp fp16 (autocast with a GradScaler) or --amp off"
+            )
+        if a.teacher_dtype == "bfloat16":
+            raise ValueError(
+                f"--teacher-dtype bfloat16: this {device_type} device has no bfloat16 support; use --teacher-dtype "
+                "float16 or float32"
+            )
+    if a.no_distill and a.teacher_dtype != "float32" and "teacher_dtype" in a.explicit:
+        raise ValueError(f"--teacher-dtype {a.teacher_dtype} with --no-distill: there is no teacher to run")
 
 
 def _preset_for(backbone: str) -> str:

@@ -90,7 +90,8 @@ RESTORED = (
     "no_latent",
     "median_scaling",
     "depth_folder",
-    "amp",
+    "amp",  # "bf16" / "fp16" / "off"; older checkpoints hold True / False (see restored_amp)
+    "teacher_dtype",
     "seed",
     "synthetic",
     "teacher_weights",
@@ -117,7 +118,7 @@ PLAIN_DEFAULTS: dict[str, Any] = {
     "preprocess": "worker",
     "synthetic": False,
     "pretrained": False,
-    "amp": False,
+    "teacher_dtype": "float32",
     "no_distill": False,
     "no_map": False,
     "no_latent": False,
@@ -128,6 +129,83 @@ PLAIN_DEFAULTS: dict[str, Any] = {
     "profile": False,
     "no_onnx": False,
 }
+
+
+# ======================================================================================================================
+# Mixed precision: --amp and --teacher-dtype
+# ======================================================================================================================
+AMP_CHOICES = ("auto", "bf16", "fp16", "off")  # "auto" is what `--amp` alone means
+TEACHER_DTYPE_CHOICES = ("float32", "bfloat16", "float16")
+
+
+def amp_choice(text: str) -> str:
+    """argparse type of --amp: one of :data:`AMP_CHOICES` (a type, not ``choices=``, so that a --config file's
+    ``amp: true`` / ``amp: false``, written by runs before --amp took a value, still reads)."""
+    if text not in AMP_CHOICES:
+        raise argparse.ArgumentTypeError(f"expected one of {', '.join(AMP_CHOICES)}, got {text!r}")
+    return text
+
+
+def resolve_amp(value: str | bool | None, device_type: str, *, bf16_supported: bool) -> str:
+    """The autocast of a run, ``"bf16"``, ``"fp16"`` (with a GradScaler) or ``"off"``, from the --amp value.
+
+    - not given (None): ``"bf16"`` on a CUDA device with bfloat16, else ``"off"``. Off on the CPU: a CPU run gives
+      the numbers it gave before --amp took a value, and bf16 on a CPU without native bf16 units is emulated
+      (docs/benchmarks.md measured it slower than float32 on this project's CPU);
+    - ``"auto"`` (``--amp`` alone) or True (``amp: true`` in a --config file): mixed precision on, in the device's
+      best format: ``"bf16"`` where it has bfloat16 (the CPU, CUDA from Ampere on), else ``"fp16"``;
+    - False: ``"off"``; ``"bf16"`` / ``"fp16"`` / ``"off"``: themselves.
+
+    Raises:
+        ValueError: any other value.
+
+    Example:
+        >>> resolve_amp(None, "cuda", bf16_supported=True), resolve_amp(None, "cpu", bf16_supported=True)
+        ('bf16', 'off')
+        >>> resolve_amp("auto", "cuda", bf16_supported=False), resolve_amp(False, "cuda", bf16_supported=True)
+        ('fp16', 'off')
+    """
+    if value is None:
+        return "bf16" if device_type == "cuda" and bf16_supported else "off"
+    if value is True or value == "auto":
+        return "bf16" if bf16_supported else "fp16"
+    if value is False:
+        return "off"
+    if isinstance(value, str) and value in AMP_CHOICES:
+        return value
+    raise ValueError(f"--amp must be one of {', '.join(AMP_CHOICES)}, got {value!r}")
+
+
+def restored_amp(value: str | bool, device_type: str) -> str:
+    """The --amp of a checkpoint's saved flags. Checkpoints written before --amp took a value hold True / False:
+    True meant fp16 + GradScaler on CUDA and bf16 on the CPU, and a resumed run keeps that (its scaler state
+    included); strings are returned as they are."""
+    if value is True:
+        return "fp16" if device_type == "cuda" else "bf16"
+    if value is False:
+        return "off"
+    return value
+
+
+def device_supports_bf16(device_type: str) -> bool:
+    """bfloat16 autocast and tensors: every CPU (emulated where it has no bf16 units), CUDA from Ampere on."""
+    import torch
+
+    return device_type == "cpu" or (device_type == "cuda" and torch.cuda.is_bf16_supported())
+
+
+def amp_dtype(amp: str) -> Any:
+    """The autocast dtype of a resolved --amp (``torch.bfloat16``, ``torch.float16``), None for ``"off"``."""
+    import torch
+
+    return {"bf16": torch.bfloat16, "fp16": torch.float16, "off": None}[amp]
+
+
+def teacher_dtype(name: str) -> Any:
+    """The teacher's dtype of --teacher-dtype (``"float32"`` -> ``torch.float32``, ...)."""
+    import torch
+
+    return {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}[name]
 
 
 def alignment_lambdas(args: argparse.Namespace) -> dict[str, float]:

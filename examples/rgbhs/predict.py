@@ -44,6 +44,7 @@ import torch
 from torch import Tensor, nn
 
 from rgbhs.checkpoint import load_checkpoint
+from rgbhs.config import amp_choice, amp_dtype, device_supports_bf16, resolve_amp
 from rgbhs.data.layout import calib_baseline_fx, read_calib
 from rgbhs.data.transforms import preprocess_thermal, resize_bilinear
 from rgbhs.models.config import MSCRFConfig
@@ -86,10 +87,12 @@ def preprocess(raw: np.ndarray, size: Sequence[int]) -> Tensor:
     return preprocess_thermal(raw, size)
 
 
-def _autocast(device: torch.device, amp: bool) -> contextlib.AbstractContextManager:
-    if not amp:
+def _autocast(device: torch.device, amp: bool | str) -> contextlib.AbstractContextManager:
+    # False / "off": none; True / "auto": bf16 where the device has it, else fp16 (as train_ms2.py's --amp)
+    dtype = amp_dtype(resolve_amp(amp, device.type, bf16_supported=device_supports_bf16(device.type)))
+    if dtype is None:
         return contextlib.nullcontext()
-    return torch.autocast(device_type=device.type, dtype=torch.float16 if device.type == "cuda" else torch.bfloat16)
+    return torch.autocast(device_type=device.type, dtype=dtype)
 
 
 @torch.no_grad()
@@ -100,10 +103,11 @@ def predict_batch(
     baseline: Tensor | None = None,
     fx: Tensor | None = None,
     *,
-    amp: bool = False,
+    amp: bool | str = False,
 ) -> Tensor:
     """Depth ``(B, 1, h, w)`` float32 metres at the network size; stereo models take ``right``, ``baseline``, ``fx``
-    (``(B,)``; ``fx`` in pixels of the network input)."""
+    (``(B,)``; ``fx`` in pixels of the network input). ``amp``: ``"bf16"``, ``"fp16"``, ``"off"``/False, or
+    ``"auto"``/True (bf16 where the device has it, else fp16)."""
     device = next(model.parameters()).device
     with _autocast(device, amp):
         if getattr(model, "_stereo", False):
@@ -182,7 +186,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--input-bits", type=int, choices=(8, 16), default=16, help="bit depth of the inputs [16]")
     p.add_argument("--batch-size", type=int, default=8, help="images per forward [8]")
     p.add_argument("--device", default=None, help="torch device [cuda if available, else cpu]")
-    p.add_argument("--amp", action="store_true", help="autocast: bf16 on CPU, fp16 on CUDA")
+    p.add_argument(
+        "--amp",
+        type=amp_choice,
+        nargs="?",
+        const="auto",
+        default="off",
+        metavar="{bf16,fp16,off,auto}",
+        help="autocast; --amp alone (auto) is bf16 where the device has bfloat16, else fp16 [off]",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -200,6 +212,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    amp = resolve_amp(getattr(args, "amp", False), device.type, bf16_supported=device_supports_bf16(device.type))
+    if amp == "bf16" and not device_supports_bf16(device.type):
+        raise ValueError(f"--amp bf16: the {device.type} device {device} has no bfloat16; use --amp fp16 or off")
     model, ckpt = load_student(args.checkpoint, device)
     stereo = bool(getattr(model, "_stereo", False))
     items = plan(args, stereo)
@@ -232,7 +247,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             fx = torch.tensor([fx_raw * size[1] / raw.shape[1] for raw, _ in raws], dtype=torch.float32)
             base = torch.full((len(chunk),), baseline, dtype=torch.float32)
             tick = time.perf_counter()
-            depth = predict_batch(model, left, right, base, fx, amp=args.amp)
+            depth = predict_batch(model, left, right, base, fx, amp=amp)
             if device.type == "cuda":
                 torch.cuda.synchronize(device)
             model_seconds += time.perf_counter() - tick
@@ -257,7 +272,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     }
     print(
         f"predicted {len(items)} image(s) ({'stereo' if stereo else 'mono'}, network {size[0]}x{size[1]}, "
-        f"{device.type}{', amp' if args.amp else ''}): {summary['ms_per_image']:.1f} ms per image "
+        f"{device.type}{'' if amp == 'off' else f', amp {amp}'}): {summary['ms_per_image']:.1f} ms per image "
         f"({summary['model_ms_per_image']:.1f} ms in the model); wrote {len(written)} file(s) "
         f"({', '.join(args.save)}) to {output}",
         flush=True,

@@ -13,7 +13,7 @@ import torch
 from torch import nn
 from torch.utils.data import DistributedSampler
 
-from rgbhs.build import TrainNet, autocast, build_student, build_supervision, build_teacher, unwrap
+from rgbhs.build import TrainNet, amp_mode, autocast, build_student, build_supervision, build_teacher, unwrap
 from rgbhs.checkpoint import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
@@ -144,7 +144,8 @@ def train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None,
     optimizer = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
     # MSCRF: cosine annealing with warm restarts every 10 epochs down to 1e-6, stepped once an epoch.
     scheduler = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(optimizer, T_0=10, T_mult=1, eta_min=1e-6)
-    scaler = torch.amp.GradScaler("cuda") if args.amp and rt.device.type == "cuda" else None
+    # fp16 overflows without loss scaling; bf16 has float32's exponent range and needs no scaler.
+    scaler = torch.amp.GradScaler(rt.device.type) if amp_mode(args, rt.device) == "fp16" else None
 
     start_epoch, step, best_val, best_epoch = 0, 0, math.inf, -1
     depth_sum, depth_count = 0.0, 0.0
