@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import io
 import json
 import math
@@ -828,12 +829,14 @@ def test_fp16_run_keeps_its_grad_scaler_and_old_checkpoints_still_load(mono_run:
 
 
 def test_teacher_in_bf16_while_the_losses_stay_float32() -> None:
-    """--teacher-dtype bfloat16: the teacher's blocks compute in bfloat16 (no autocast), the alignment losses are
-    float32 and finite, and the student's gradient is finite."""
+    """--teacher-dtype bfloat16 (HierarchicalSupervision(teacher_dtype=torch.bfloat16)): the teacher's blocks
+    compute in bfloat16 (no autocast), the alignment losses are float32, finite and near those of the same teacher
+    weights in float32 (the default, teacher_dtype None), and the student's gradient is finite."""
     torch.manual_seed(0)
     args = _tiny_step_args("--teacher-dtype", "bfloat16")
     student = build.build_student(args)
     teacher = build.build_teacher(args, student.config)
+    teacher32 = copy.deepcopy(teacher)  # the same weights, kept float32 (the wrapper casts its teacher in place)
     hs = build.build_supervision(args, teacher, student)
     assert hs.teacher_dtype is torch.bfloat16
     assert {p.dtype for p in teacher.parameters()} == {torch.bfloat16}  # cast once: half the teacher's memory
@@ -853,6 +856,9 @@ def test_teacher_in_bf16_while_the_losses_stay_float32() -> None:
     assert all(p.grad is None for p in teacher.parameters())
     hs.remove()
     # float32 (the default) passes None: the teacher as built, the path of every run before the flag
-    default = build.build_supervision(_tiny_step_args(), build.build_teacher(args, student.config), student)
-    assert default.teacher_dtype is None
+    default = build.build_supervision(_tiny_step_args(), teacher32, student)
+    assert default.teacher_dtype is None and {p.dtype for p in teacher32.parameters()} == {torch.float32}
+    reference = build.TrainNet(student, default, stereo=False).train()(_tiny_batch())  # (no_grad captures nothing)
     default.remove()
+    for name in ("map_loss", "cos_loss", "kl_loss"):  # bf16 keeps ~3 significant digits of the teacher's maps
+        assert float(losses[name].detach()) == pytest.approx(float(reference[name]), rel=0.05), name
