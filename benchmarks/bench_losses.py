@@ -14,22 +14,32 @@ student's gradient, in both argument orders (the worse one).
     python benchmarks/bench_losses.py                 # the three sizes of the issue, CPU
     python benchmarks/bench_losses.py --device cuda   # on a GPU
     python benchmarks/bench_losses.py --precision-only
+    python benchmarks/bench_losses.py --previous /tmp/previous.py  # also time another functional.py's loss
+
+``--previous FILE`` loads the ``correlation_loss`` of another ``functional.py`` (e.g. ``git show
+main:thermo_distill/functional.py > /tmp/previous.py``) as a module of its own and adds its median time, in the
+same interleaved rounds, the median (and range) of the ratio previous / ours within a round, and its peak memory
+to every row. ``--threads 1`` times without OpenMP thread wake-ups (steadier on a shared machine).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import statistics
+import sys
+import time
 
 import torch
 
 from _measure import (
     human_bytes,
-    interleaved_medians,
     machine_description,
     peak_bytes,
     print_table_header,
     ratio_cell,
     saved_bytes,
+    sync,
 )
 from thermo_distill.functional import correlation_loss
 
@@ -78,7 +88,12 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--naive-budget-gib", type=float, default=16.0, help="largest naive positions run")
     parser.add_argument("--precision-only", action="store_true", help="only the precision table")
+    parser.add_argument("--previous", help="a functional.py whose correlation_loss is timed too")
+    parser.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    previous = load_functional(args.previous).correlation_loss if args.previous else None
     device = torch.device(args.device)
     torch.manual_seed(0)
     print(f"machine: {machine_description()}; device {device}")
@@ -90,6 +105,8 @@ def main() -> None:
         "| (B, C, H, W) | mode | ours ms | naive ms | speed-up | ours peak | naive peak | peak ratio "
         "| ours saved | naive saved | saved ratio |"
     )
+    if previous is not None:
+        header += " previous ms | previous / ours (range) | previous peak |"
     print_table_header(header)
     for full_size in SIZES:
         for mode in MODES:
@@ -98,11 +115,34 @@ def main() -> None:
                 size, budget = full_size, args.naive_budget_gib * 2**30
                 while naive_positions_bytes(*size) > budget and size[1] > 1:
                     size = (size[0], size[1] // 2, size[2], size[3])
-                if size != full_size:
+                if size != full_size and naive_positions_bytes(*size) <= budget:  # (--naive-budget-gib 0: none)
                     sizes = [full_size, size]
             for size in sizes:
                 run_naive = mode != "positions" or naive_positions_bytes(*size) <= args.naive_budget_gib * 2**30
-                print(row(size, mode, device, args.repeats, run_naive), flush=True)
+                print(row(size, mode, device, args.repeats, run_naive, previous), flush=True)
+
+
+def interleaved_rounds(steps, *, device: torch.device, repeats: int) -> dict[str, list[float]]:
+    """Seconds of every round per step after one warm-up round; each round runs every step once, in turn."""
+    times = {name: [] for name in steps}
+    for round_index in range(repeats + 1):
+        for name, step in steps.items():
+            sync(device)
+            start = time.perf_counter()
+            step()
+            sync(device)
+            if round_index:
+                times[name].append(time.perf_counter() - start)
+    return times
+
+
+def load_functional(path: str):
+    """Another ``functional.py`` (e.g. the one on main) as a module of its own, ``previous_functional``."""
+    spec = importlib.util.spec_from_file_location("previous_functional", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
 
 
 def _loss_and_grad(fn, student, teacher):
@@ -143,7 +183,7 @@ def precision_table(device: torch.device) -> None:
             print("| " + " | ".join(cells) + " |", flush=True)
 
 
-def row(size, mode, device, repeats, run_naive):
+def row(size, mode, device, repeats, run_naive, previous=None):
     student = torch.randn(size, device=device, requires_grad=True)
     teacher = student.detach() + 0.1 * torch.randn(size, device=device)
     ours = lambda s, t: correlation_loss(s, t, mode=mode)  # noqa: E731
@@ -151,13 +191,25 @@ def row(size, mode, device, repeats, run_naive):
     steps = {"ours": step_of(ours, student, teacher)}
     if run_naive:
         steps["naive"] = step_of(naive, student, teacher)
-    times = interleaved_medians(steps, device=device, repeats=repeats if mode != "positions" else 3, warmup=1)
+    if previous is not None:
+        steps["previous"] = step_of(lambda s, t: previous(s, t, mode=mode), student, teacher)
+    rounds = interleaved_rounds(steps, device=device, repeats=repeats if not (run_naive and mode == "positions") else 3)
+    times = {name: statistics.median(values) for name, values in rounds.items()}
     p_ours, s_ours = memory_of(ours, student, teacher, device)
     cells = [f"{size}", mode, f"{times['ours'] * 1e3:.2f}"]
+    tail = []
+    if previous is not None:  # the ratio within each round: a change of load between rounds cancels out
+        ratios = sorted(p / o for p, o in zip(rounds["previous"], rounds["ours"], strict=True))
+        p_previous = peak_bytes(steps["previous"], device=device)
+        tail = [
+            f"{times['previous'] * 1e3:.2f}",
+            f"{statistics.median(ratios):.2f}x ({ratios[0]:.2f}-{ratios[-1]:.2f})",
+            human_bytes(p_previous),
+        ]
     if not run_naive:
         need = human_bytes(naive_positions_bytes(*size))
         cells += [f"not run (needs ~{need})", "-", human_bytes(p_ours), "-", "-", human_bytes(s_ours), "-", "-"]
-        return "| " + " | ".join(cells) + " |"
+        return "| " + " | ".join(cells + tail) + " |"
     p_naive, s_naive = memory_of(naive, student, teacher, device)
     with torch.no_grad():
         mismatch = abs(float(ours(student, teacher)) / float(naive(student, teacher)) - 1)
@@ -173,7 +225,7 @@ def row(size, mode, device, repeats, run_naive):
         human_bytes(s_naive),
         ratio_cell(s_naive, s_ours),
     ]
-    return "| " + " | ".join(cells) + " |"
+    return "| " + " | ".join(cells + tail) + " |"
 
 
 if __name__ == "__main__":
