@@ -19,7 +19,8 @@ student's gradient, in both argument orders (the worse one).
 ``--previous FILE`` loads the ``correlation_loss`` of another ``functional.py`` (e.g. ``git show
 main:thermo_distill/functional.py > /tmp/previous.py``) as a module of its own and adds its median time, in the
 same interleaved rounds, the median (and range) of the ratio previous / ours within a round, and its peak memory
-to every row. ``--threads 1`` times without OpenMP thread wake-ups (steadier on a shared machine).
+to every row. ``--threads 1`` times without OpenMP thread wake-ups (steadier on a shared machine), ``--cpu-time``
+by the process's CPU time instead of wall time.
 """
 
 from __future__ import annotations
@@ -90,6 +91,7 @@ def main() -> None:
     parser.add_argument("--precision-only", action="store_true", help="only the precision table")
     parser.add_argument("--previous", help="a functional.py whose correlation_loss is timed too")
     parser.add_argument("--threads", type=int, help="torch threads (default: torch's)")
+    parser.add_argument("--cpu-time", action="store_true", help="time by the process's CPU time (use --threads 1)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -119,20 +121,22 @@ def main() -> None:
                     sizes = [full_size, size]
             for size in sizes:
                 run_naive = mode != "positions" or naive_positions_bytes(*size) <= args.naive_budget_gib * 2**30
-                print(row(size, mode, device, args.repeats, run_naive, previous), flush=True)
+                print(row(size, mode, device, args.repeats, run_naive, previous, args.cpu_time), flush=True)
 
 
-def interleaved_rounds(steps, *, device: torch.device, repeats: int) -> dict[str, list[float]]:
-    """Seconds of every round per step after one warm-up round; each round runs every step once, in turn."""
+def interleaved_rounds(steps, *, device: torch.device, repeats: int, clock=time.perf_counter) -> dict[str, list[float]]:
+    """Seconds of every round per step after one warm-up round; each round runs every step once, in turn.
+    ``clock=time.process_time``: CPU time of the process (with one thread, time spent descheduled by other load
+    does not count)."""
     times = {name: [] for name in steps}
     for round_index in range(repeats + 1):
         for name, step in steps.items():
             sync(device)
-            start = time.perf_counter()
+            start = clock()
             step()
             sync(device)
             if round_index:
-                times[name].append(time.perf_counter() - start)
+                times[name].append(clock() - start)
     return times
 
 
@@ -183,7 +187,7 @@ def precision_table(device: torch.device) -> None:
             print("| " + " | ".join(cells) + " |", flush=True)
 
 
-def row(size, mode, device, repeats, run_naive, previous=None):
+def row(size, mode, device, repeats, run_naive, previous=None, cpu_time=False):
     student = torch.randn(size, device=device, requires_grad=True)
     teacher = student.detach() + 0.1 * torch.randn(size, device=device)
     ours = lambda s, t: correlation_loss(s, t, mode=mode)  # noqa: E731
@@ -193,7 +197,12 @@ def row(size, mode, device, repeats, run_naive, previous=None):
         steps["naive"] = step_of(naive, student, teacher)
     if previous is not None:
         steps["previous"] = step_of(lambda s, t: previous(s, t, mode=mode), student, teacher)
-    rounds = interleaved_rounds(steps, device=device, repeats=repeats if not (run_naive and mode == "positions") else 3)
+    rounds = interleaved_rounds(
+        steps,
+        device=device,
+        repeats=repeats if not (run_naive and mode == "positions") else 3,
+        clock=time.process_time if cpu_time else time.perf_counter,
+    )
     times = {name: statistics.median(values) for name, values in rounds.items()}
     p_ours, s_ours = memory_of(ours, student, teacher, device)
     cells = [f"{size}", mode, f"{times['ours'] * 1e3:.2f}"]

@@ -17,8 +17,10 @@ It prints, per form and ``corr_mode``: the ops of the forward and of the backwar
 are not views (a view launches nothing), and each total over the straightforward form's, all from the same run. The
 ``positions`` straightforward form, which builds (B, C, HW, HW) Grams (7.5 GiB a layer here), is counted on
 ``meta`` tensors (same ops, no memory, no data). Then, unless ``--counts-only``: the median forward+backward time
-of each form over interleaved rounds (``columns``, the default mode) and the peak memory of one forward+backward
-beyond its inputs (CPU: the profiler's record of every allocation and free; CUDA: the allocator's peak).
+of each form over interleaved rounds (``columns``, the default mode; wall time, or the process's CPU time with
+``--cpu-time``), the median and range of its ratio to ours within a round, and the peak memory of one
+forward+backward beyond its inputs (CPU: the profiler's record of every allocation and free; CUDA: the
+allocator's peak).
 
     python bench_ops.py                                  # from benchmarks/, the paper's size on the CPU
     python bench_ops.py --previous /tmp/previous.py --repeats 7
@@ -30,6 +32,7 @@ from __future__ import annotations
 import argparse
 import collections
 import statistics
+import time
 from collections.abc import Callable, Sequence
 
 import torch
@@ -127,6 +130,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--counts-only", action="store_true", help="only the op counts")
     parser.add_argument("--threads", type=int, help="torch threads (default: torch's)")
+    parser.add_argument("--cpu-time", action="store_true", help="time by the process's CPU time (use --threads 1)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -160,12 +164,14 @@ def main() -> None:
         return
     print()
     print(
-        f"forward+backward, columns mode, {args.repeats} interleaved rounds: median ms, and the median (range) of the "
-        "ratio to ours within a round; peak beyond the inputs"
+        f"forward+backward, columns mode, {args.repeats} interleaved rounds: median ms "
+        f"({'CPU time' if args.cpu_time else 'wall time'}), and the median (range) of the ratio to ours within a "
+        "round; peak beyond the inputs"
     )
     print_table_header("| form | ms | ms / ours (range) | ms / straightforward | peak | peak / straightforward |")
     steps = {name: (lambda fn=fn: step(fn, *inputs, "columns")) for name, fn in forms.items()}
-    rounds = interleaved_rounds(steps, device=device, repeats=args.repeats)
+    clock = time.process_time if args.cpu_time else time.perf_counter
+    rounds = interleaved_rounds(steps, device=device, repeats=args.repeats, clock=clock)
     peaks = {name: peak_bytes(fn, device=device) for name, fn in steps.items()}
     times = {name: statistics.median(values) for name, values in rounds.items()}
     for name in forms:

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 import thermo_distill as td
 from thermo_distill import functional as F
@@ -260,6 +261,52 @@ def test_positions_never_builds_the_hw_by_hw_matrix():
         s.requires_grad_(True)
         F.correlation_loss(s, t, mode="positions").backward()
     assert max(largest) <= 768 * 16 * 40  # O(C * HW), nothing quadratic in HW
+
+
+class _OpCounter(TorchDispatchMode):
+    def __init__(self):
+        super().__init__()
+        self.count = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.count += 1
+        return func(*args, **(kwargs or {}))
+
+
+def _ops_of_step(loss_fn, student, teacher):
+    """Top-level aten ops of one forward and backward."""
+    student = student.clone().requires_grad_(True)
+    with _OpCounter() as counter:
+        loss_fn(student, teacher).backward()
+    return counter.count
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("shape", [(3, 5, 4, 6), (3, 5, 6, 4)])
+def test_correlation_in_chunks_equals_one_pass(mode, shape, monkeypatch):
+    # above _CHUNK_ELEMENTS the float64 normalization runs on chunks of maps (the last one shorter here)
+    s, t = perturbed_pair(shape, 1e-3, seed=22)
+    s, t = s.requires_grad_(True), (100 * t).requires_grad_(True)
+    one_pass = F.correlation_loss(s, t, mode=mode, reduction="none")
+    grads = torch.autograd.grad(one_pass.sum(), (s, t))
+    monkeypatch.setattr(F, "_CHUNK_ELEMENTS", 4 * shape[-2] * shape[-1])  # 15 maps in chunks of 4
+    chunked = F.correlation_loss(s, t, mode=mode, reduction="none")
+    torch.testing.assert_close(chunked, one_pass, rtol=1e-6, atol=0)
+    for got, want in zip(torch.autograd.grad(chunked.sum(), (s, t)), grads, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-12)
+    expected = ref_correlation(s.detach(), t.detach(), mode, True)
+    torch.testing.assert_close(chunked.double(), expected, rtol=1e-5, atol=0)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_correlation_op_count_does_not_grow_with_the_maps(mode, monkeypatch):
+    # one pass up to _CHUNK_ELEMENTS: the ops launched (a kernel each on a GPU) are the same for 640 elements and
+    # for 655k (previously a float64 chunk loop of 2^18 elements, ~25 ops a chunk); above it they grow
+    small, large = perturbed_pair((1, 1, 16, 40), 0.1, seed=23), perturbed_pair((2, 512, 16, 40), 0.1, seed=23)
+    loss = lambda a, b: F.correlation_loss(a, b, mode=mode)  # noqa: E731
+    assert _ops_of_step(loss, *small) == _ops_of_step(loss, *large)
+    monkeypatch.setattr(F, "_CHUNK_ELEMENTS", 1 << 18)
+    assert _ops_of_step(loss, *large) > _ops_of_step(loss, *small) + 10
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -543,6 +590,82 @@ def test_hierarchical_loss_terms_and_gradients():
     assert scaled.map_loss.item() == pytest.approx(plain.map_loss.item(), rel=1e-5)
     assert scaled.cos_loss.item() == pytest.approx(plain.cos_loss.item(), rel=1e-5)
     assert scaled.kl_loss.item() != pytest.approx(plain.kl_loss.item(), rel=1e-3)
+
+
+def _per_layer_loss(student, teacher, confidence, corr_mode):
+    """hierarchical_loss's total by the public functions, one layer at a time (what batching must not change)."""
+    total = 0.0
+    for s, t in zip(student, teacher, strict=True):
+        per_sample = (
+            0.5 * F.correlation_loss(s, t, mode=corr_mode, reduction="none")
+            + F.pooled_cosine_loss(s, t, reduction="none")
+            + 0.1 * F.temperature_kl_loss(s, t, reduction="none")
+        )
+        total = total + (per_sample * confidence).mean()
+    return total / len(student)
+
+
+@pytest.mark.parametrize("corr_mode", MODES)
+def test_hierarchical_loss_float32_at_a_scale_gap(corr_mode):
+    # float32 layers of two widths, interleaved (the latent terms of all layers of one width go in one call and
+    # come back in layer order), teacher = 100 x (student + 1e-4): values against the float64 reference loop,
+    # gradients against the per-layer composition of the public functions
+    g = torch.Generator().manual_seed(24)
+    shapes = [(3, 6, 4, 5), (3, 10, 5, 4), (3, 6, 4, 5), (3, 10, 2, 3)]
+    student = [torch.randn(shape, generator=g) for shape in shapes]
+    teacher = [100 * (s + 1e-4 * torch.randn(s.shape, generator=g)) for s in student]
+    confidence = torch.tensor([0.2, 0.9, 0.55])
+    expected = ref_hierarchical(student, teacher, (0.5, 1.0, 0.1), 1.0, corr_mode, True, confidence, "weight")
+    per_layer = [
+        ref_hierarchical([s], [t], (0.5, 1.0, 0.1), 1.0, corr_mode, True, confidence, "weight")
+        for s, t in zip(student, teacher, strict=True)
+    ]
+    student = [s.requires_grad_(True) for s in student]
+    out = F.hierarchical_loss(student, teacher, corr_mode=corr_mode, confidence=confidence)
+    assert out.loss.dtype == torch.float32
+    assert out.loss.item() == pytest.approx(expected, rel=1e-5)
+    torch.testing.assert_close(out.per_layer.double(), torch.tensor(per_layer, dtype=torch.float64), rtol=1e-5, atol=0)
+    grads = torch.autograd.grad(out.loss, student)
+    want = torch.autograd.grad(_per_layer_loss(student, teacher, confidence, corr_mode), student)
+    for got, ref in zip(grads, want, strict=True):
+        torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-9)
+
+
+def test_hierarchical_loss_op_count_is_that_of_one_layer_per_layer():
+    # no chunk loop, and the latent terms in one call for all layers: each extra layer adds the same few ops
+    def ops(layers):
+        s, t = perturbed_pair((2, 8, 16, 40), 0.1, seed=25)
+        student = [s.clone().requires_grad_(True) for _ in range(layers)]
+        with _OpCounter() as counter:
+            F.hierarchical_loss(student, [t] * layers, confidence=torch.tensor([0.5, 1.0])).loss.backward()
+        return counter.count
+
+    one, two, four = ops(1), ops(2), ops(4)
+    assert four - two == 2 * (two - one)  # linear in L
+    assert two - one < 100  # a layer: its correlation (~60 ops), two poolings and the stacking
+
+
+@pytest.mark.parametrize("corr_mode", ["columns", "positions"])
+def test_hierarchical_loss_compiles_without_graph_breaks(corr_mode):
+    # graph capture of the whole objective, forward and backward, fullgraph (a graph break is an error; aot_eager:
+    # tracing is what can fail, and inductor's C++ build would cost ~20 s a graph on 2 cores); layers of two widths
+    # and, in columns mode, both Gram forms (K <= R and K > R; rows mode runs the same ops on the transposes)
+    g = torch.Generator().manual_seed(26)
+    shapes = [(2, 4, 3, 5), (2, 6, 5, 3), (2, 4, 3, 5)]
+    student = [torch.randn(shape, generator=g, requires_grad=True) for shape in shapes]
+    teacher = [10 * torch.randn(shape, generator=g) for shape in shapes]
+    confidence = torch.tensor([0.3, 0.8])
+
+    def loss(s, t, c):
+        return F.hierarchical_loss(s, t, corr_mode=corr_mode, confidence=c).loss
+
+    compiled = torch.compile(loss, fullgraph=True, backend="aot_eager")
+    value = compiled(student, teacher, confidence)
+    grads = torch.autograd.grad(value, student)
+    eager = loss(student, teacher, confidence)
+    torch.testing.assert_close(value, eager)
+    for got, want in zip(grads, torch.autograd.grad(eager, student), strict=True):
+        torch.testing.assert_close(got, want)
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -144,14 +144,6 @@ def _pow2_scale(x: Tensor, dims: tuple[int, ...]) -> Tensor:
     return torch.where(ok, torch.exp2(-exponent), 1.0).to(x.dtype)
 
 
-def _pow2_near(x: Tensor, max_exponent: int) -> Tensor:
-    """The power of two nearest positive finite ``x`` (elementwise; exponent clamped to +-``max_exponent``, so that
-    it is finite in the dtype it is used in), 1 elsewhere."""
-    ok = (x > 0) & torch.isfinite(x)
-    exponent = torch.round(torch.log2(torch.where(ok, x, 1.0))).clamp(-max_exponent, max_exponent)
-    return torch.where(ok, torch.exp2(exponent), 1.0)
-
-
 def _safe_norm(x: Tensor, dims: tuple[int, ...]) -> Tensor:
     """Euclidean norm over ``dims`` (kept), exactly 0 for a zero input and with a zero (not NaN) gradient there;
     NaN for a NaN input. Rescale ``x`` by :func:`_pow2_scale` first where the squares could over/underflow."""
@@ -171,14 +163,23 @@ def _safe_divide(num: Tensor, den: Tensor) -> Tensor:
 # map-level alignment: correlation (Gram) loss, Eq. 2
 # ----------------------------------------------------------------------------------------------------
 _MAP_DIMS = (-2, -1)
-# Elements per chunk of the float64 sum/difference: its float64 temporaries stay a few MiB whatever the map size.
-_CHUNK_ELEMENTS = 1 << 18
+# float32 maps are normalized in float64 in one pass up to this many elements a call (the float64 work holds about
+# 20 bytes an element at once: 160 MiB here); larger inputs go in chunks of it. The paper's ViT-B layer at batch 6,
+# (6, 768, 16, 40), has 2.9M elements: one pass, no Python loop.
+_CHUNK_ELEMENTS = 1 << 23
 
 
 def _inverse(norm: Tensor) -> Tensor:
     """``1 / norm`` where ``norm > 0``, else 0 (the normalized version of a zero map is the zero map)."""
     positive = norm > 0
     return torch.where(positive, 1.0 / torch.where(positive, norm, 1.0), 0.0)
+
+
+def _inverse_norm(x: Tensor) -> Tensor:
+    """``1/|x|`` over the last two dims (kept), computed in place on the norm: 0 for a zero map (whose unit map is
+    the zero map), 0 for an infinite one (its unit map is then NaN where x is infinite), NaN for a NaN map."""
+    inverse = torch.linalg.vector_norm(x, dim=_MAP_DIMS, keepdim=True).reciprocal_()
+    return inverse.nan_to_num_(nan=math.nan, posinf=0.0)
 
 
 def _map_dot(a: Tensor, b: Tensor) -> Tensor:
@@ -188,7 +189,7 @@ def _map_dot(a: Tensor, b: Tensor) -> Tensor:
 
 def _exact_sum_and_difference(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """float64 maps ``(N, H, W)``: ``S``, ``D`` by the exact-difference form after power-of-two rescaling, and the
-    per-map ``a_x``, ``a_y``, ``1/|a_x x|``, ``1/|a_y y|`` (see :func:`_sum_and_difference`)."""
+    per-map ``a_x``, ``a_y``, ``1/|a_x x|``, ``1/|a_y y|`` (see :func:`_GramDifference`)."""
     a_x, a_y = _pow2_scale(x, _MAP_DIMS), _pow2_scale(y, _MAP_DIMS)
     x, y = x * a_x, y * a_y
     norm_x = torch.linalg.vector_norm(x, dim=_MAP_DIMS, keepdim=True)
@@ -207,73 +208,63 @@ def _exact_sum_and_difference(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Ten
     return s, d, a_x, a_y, inv_x, inv_y
 
 
-def _sum_and_difference(
-    x: Tensor, y: Tensor, normalize: bool, gram_mode: str | None = None
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor | None]:
-    """``S = X + Y``, ``D = X - Y`` of the (optionally unit-normalized) contiguous maps ``(..., H, W)`` in the
-    inputs' dtype; and per map ``(..., 1, 1)`` float64: exact power-of-two scales ``a_x``, ``a_y`` (max-abs near 1)
-    and ``1/|a_x x|``, ``1/|a_y y|`` (all 1 without normalization; the backward scales by them so that none of its
-    factors over/underflows).
+def _float64_sum_and_difference(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """float64 maps ``(N, H, W)``: ``S = X + Y``, ``D = X - Y`` of the unit maps and ``1/|x|``, ``1/|y|``
+    ``(N, 1, 1)``, by :func:`_exact_sum_and_difference`."""
+    s, d, a_x, a_y, inv_x, inv_y = _exact_sum_and_difference(x, y)
+    return s, d, a_x * inv_x, a_y * inv_y
 
-    Precision. Forming ``X = x/|x|`` and ``Y = y/|y|`` in float32 and subtracting loses the digits that matter when
-    the maps nearly agree: each unit map carries the rounding error of its norm, coherent over the map and of the
-    order of D itself at a relative difference of 1e-4. The exact-difference form
-    ``D = (x - y)/|x| + y (1/|x| - 1/|y|)`` fixes that only when ``|x|`` and ``|y|`` are close: at a scale gap
-    (teacher = 100 x student) its two terms are 100 x D and cancel. So float32 maps are normalized and subtracted
-    in float64, on chunks of maps into preallocated buffers (the float64 temporaries stay a few MiB whatever the
-    size): the norms' rounding (1e-16) is far below what a float32 D resolves, whatever the scale ratio, and float32
-    values squared in float64 neither overflow nor underflow.
 
-    float64 maps keep the exact-difference form, with ``1/|x| - 1/|y| = -<x - y, x + y> / (|x| |y| (|x| + |y|))``,
-    after scaling each map by a power of two (exact) that brings its max-abs near 1 (no over/underflow) and y by
-    the power of two that brings its norm within a factor sqrt(2) of x's (what cancels is then at most ~0.4 of the
-    unit scale). A zero map's unit map is zero; NaN/Inf in a map make its S and D non-finite.
+def _float32_sum_and_difference(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """float32 maps ``(N, H, W)``: ``S = X + Y``, ``D = X - Y`` of the unit maps, formed in float64 and rounded
+    once to float32, and ``1/|x|``, ``1/|y|`` ``(N, 1, 1)`` float64. Holds two float64 maps and the float32 S
+    at once (20 bytes an element)."""
+    x64, y64 = x.to(torch.float64), y.to(torch.float64)
+    inv_x, inv_y = _inverse_norm(x64), _inverse_norm(y64)
+    y64.mul_(inv_y)
+    # unit maps scaled before adding (not by addcmul, which may fuse the product and the sum): equal maps give
+    # D = 2X - 2Y = 0 exactly
+    s = x64.mul_(inv_x).add_(y64).to(torch.float32)  # S = X + Y
+    x64.sub_(y64, alpha=2)  # S - 2Y = D: float64 keeps the digits that cancel
+    del y64
+    return s, x64.to(torch.float32), inv_x, inv_y
 
-    With ``gram_mode``, also the ``K x K`` Gram ``X_m^T X_m`` of x's unit map (``_as_matrices(X, gram_mode)``), in
-    the inputs' dtype (what the closed-form gradient's projection needs); else None.
-    """
-    if not normalize:
-        one = torch.ones((), dtype=torch.float64, device=x.device)
-        return x + y, x - y, one, one, one, one, None
-    lead, (h, w) = x.shape[:-2], x.shape[-2:]
-    xf, yf = x.reshape(-1, h, w), y.reshape(-1, h, w)
-    gram = None
-    if x.dtype == torch.float64:
-        s, d, a_x, a_y, inv_x, inv_y = _exact_sum_and_difference(xf, yf)
-        if gram_mode is not None:
-            unit = _as_matrices(xf * (a_x * inv_x), gram_mode)
-            gram = torch.matmul(unit.transpose(-2, -1), unit)
-    else:
-        n = xf.shape[0]
-        step = min(n, max(1, _CHUNK_ELEMENTS // max(1, h * w)))
-        s, d = torch.empty_like(xf), torch.empty_like(xf)
-        inv_x = torch.empty((n, 1, 1), dtype=torch.float64, device=x.device)
-        inv_y = torch.empty_like(inv_x)
-        unit_x = torch.empty((step, h, w), dtype=torch.float64, device=x.device)
-        unit_y = torch.empty_like(unit_x)
-        if gram_mode is not None:
-            side = w if gram_mode == "columns" else h
-            gram = torch.empty((n, side, side), dtype=x.dtype, device=x.device)
-            gram_buffer = torch.empty((step, side, side), dtype=torch.float64, device=x.device)
-        for i in range(0, n, step):
-            j = min(i + step, n)
-            ux, uy = unit_x[: j - i].copy_(xf[i:j]), unit_y[: j - i].copy_(yf[i:j])
-            inv_x[i:j] = _inverse(torch.linalg.vector_norm(ux, dim=_MAP_DIMS, keepdim=True))
-            inv_y[i:j] = _inverse(torch.linalg.vector_norm(uy, dim=_MAP_DIMS, keepdim=True))
-            ux.mul_(inv_x[i:j])
-            uy.mul_(inv_y[i:j])
-            if gram is not None:
-                u_m = _as_matrices(ux, gram_mode)
-                gram[i:j].copy_(torch.bmm(u_m.transpose(-2, -1), u_m, out=gram_buffer[: j - i]))
-            s[i:j].copy_(ux).add_(uy)  # S = X + Y has no cancellation: float32 rounding is fine
-            d[i:j].copy_(ux.sub_(uy))  # D in float64, then rounded once; no allocation in the loop
-        # the powers of two nearest 1/|x|, 1/|y|: a_x x has a norm near 1 (no over/underflow in the backward)
-        a_x, a_y = _pow2_near(inv_x, 126), _pow2_near(inv_y, 126)  # float32 keeps 2^126 finite
-        inv_x, inv_y = inv_x / a_x, inv_y / a_y
-    a_x, a_y, inv_x, inv_y = (t.reshape(*lead, 1, 1) for t in (a_x, a_y, inv_x, inv_y))
-    if gram is not None:
-        gram = gram.reshape(*lead, *gram.shape[-2:])
-    return s.reshape(x.shape).to(x.dtype), d.reshape(x.shape).to(x.dtype), a_x, a_y, inv_x, inv_y, gram
+
+def _float32_unit_gram(x: Tensor, mode: str) -> tuple[Tensor, Tensor]:
+    """float32 maps ``(N, H, W)``: the ``K x K`` Gram ``X_m^T X_m`` of the unit map in float64 and ``1/|x|``
+    ``(N, 1, 1)`` float64 (one float64 map at a time)."""
+    x64 = x.to(torch.float64)
+    inverse = _inverse_norm(x64)
+    x_m = _as_matrices(x64, mode)
+    gram = torch.bmm(x_m.transpose(-2, -1), x_m)
+    return gram.mul_(inverse.square()), inverse
+
+
+def _float32_gram_difference(x: Tensor, y: Tensor, mode: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """float32 maps ``(N, H, W)`` whose Gram is no larger than the map (``K <= R``): ``M = X^T X - Y^T Y`` from
+    the two float64 Gram matrices (what cancels is 1e-16 of the unit scale: at a relative difference of 1e-4
+    between the maps M keeps ~12 digits), ``<X^T X, M>`` and ``1/|x|``, ``1/|y|``."""
+    gram_x, inv_x = _float32_unit_gram(x, mode)
+    gram_y, inv_y = _float32_unit_gram(y, mode)
+    m = gram_x - gram_y
+    return m, _map_dot(gram_x, m), inv_x, inv_y
+
+
+def _in_chunks(fn, x: Tensor, y: Tensor, *args: object) -> tuple[Tensor, ...]:
+    """``fn(x, y, *args)`` for maps ``(N, H, W)``, in one call up to ``_CHUNK_ELEMENTS`` elements, else on chunks
+    of maps whose results are copied into outputs allocated once (concatenated along the first dim)."""
+    n, per_map = x.shape[0], x.shape[-2] * x.shape[-1]
+    step = max(1, _CHUNK_ELEMENTS // per_map)
+    if n <= step:
+        return fn(x, y, *args)
+    outputs: list[Tensor] = []
+    for i in range(0, n, step):
+        part = fn(x[i : i + step], y[i : i + step], *args)
+        if not outputs:
+            outputs = [p.new_empty((n, *p.shape[1:])) for p in part]
+        for out, p in zip(outputs, part, strict=True):
+            out[i : i + step].copy_(p)
+    return tuple(outputs)
 
 
 def _as_matrices(t: Tensor, mode: str) -> Tensor:
@@ -285,26 +276,13 @@ def _as_matrices(t: Tensor, mode: str) -> Tensor:
     return t
 
 
-def _eye_like(m: Tensor) -> Tensor:
-    return torch.eye(m.shape[-1], dtype=m.dtype, device=m.device)
-
-
-def _two_products(
-    a: Tensor, u: Tensor, b: Tensor, v: Tensor, shift: Tensor | None, scale: Tensor, sign_b: int = 1
-) -> Tensor:
-    """``(scale * (a + shift I)) @ u + (scale * (b + sign_b * shift I)) @ v`` for batches of small square ``a``, ``b``
-    (modified in place) and ``R x K`` matrices ``u``, ``v``, without a map-sized temporary for the sum."""
-    if shift is not None:
-        a.diagonal(dim1=-2, dim2=-1).add_(shift[..., 0])
-        b.diagonal(dim1=-2, dim2=-1).add_(sign_b * shift[..., 0])
-    a, b = a.mul_(scale), b.mul_(scale)
-    batch = u.shape[:-2]
-    out = torch.baddbmm(
-        torch.bmm(a.reshape(-1, *a.shape[-2:]), u.reshape(-1, *u.shape[-2:])),
-        b.reshape(-1, *b.shape[-2:]),
-        v.reshape(-1, *v.shape[-2:]),
-    )
-    return out.reshape(*batch, *out.shape[-2:])
+def _two_products(a: Tensor, u: Tensor, b: Tensor, v: Tensor, transposed: bool) -> Tensor:
+    """``a @ u + b @ v`` for ``(N, R, R)`` ``a``, ``b`` and ``(N, R, K)`` ``u``, ``v`` without a map-sized
+    temporary for the sum; ``transposed``: ``u``, ``v`` are given as ``(N, K, R)`` and the result is transposed
+    back, ``u @ a^T + v @ b^T`` (the layout of the input maps in ``rows`` mode: no copy to match it)."""
+    if transposed:
+        return torch.bmm(u, a.transpose(-2, -1)).baddbmm_(v, b.transpose(-2, -1))
+    return torch.bmm(a, u).baddbmm_(b, v)
 
 
 def _gram_difference_autograd(x: Tensor, y: Tensor, mode: str, normalize: bool) -> Tensor:
@@ -327,22 +305,36 @@ def _gram_difference_autograd(x: Tensor, y: Tensor, mode: str, normalize: bool) 
 
 
 class _GramDifference(torch.autograd.Function):
-    """Per channel map ``||X^T X - Y^T Y||_F^2``, maps ``(B, C, H, W)`` -> ``(B, C)``; X are the ``R x K`` matrices
-    of ``mode`` and the Gram matrices ``K x K``.
+    """Per map ``||X^T X - Y^T Y||_F^2``, maps ``(N, H, W)`` -> ``(N,)``; X are the ``R x K`` matrices of ``mode``
+    (:func:`_as_matrices`) and the Gram matrices ``K x K``; with ``normalize``, X and Y are the unit maps
+    ``x/|x|``, ``y/|y|`` (a zero map's is zero).
 
-    With ``S = X + Y`` and ``D = X - Y``: ``M = X^T X - Y^T Y = (S^T D + D^T S)/2``, so every term is proportional
-    to D (the expansion into three Gram norms cancels catastrophically when the maps agree). No matrix larger than
-    ``min(R, K)^2`` is formed: for ``K > R``, ``||M||^2 = (<P, E> + <Q, Q^T>)/2`` with the ``R x R`` products
-    ``P = S S^T``, ``E = D D^T``, ``Q = D S^T``.
+    Precision. Forming the unit maps in float32 and subtracting loses the digits that matter when the maps nearly
+    agree: each unit map carries the rounding of its norm, coherent over the map and of the order of the difference
+    itself at a relative difference of 1e-4; at a scale gap (teacher = 100 x student) the exact-difference form
+    ``D = (x - y)/|x| + y (1/|x| - 1/|y|)`` cancels too. So float32 maps are normalized in float64 (float32 values
+    squared in float64 neither overflow nor underflow, whatever the scale ratio of the two maps), in one pass
+    (in chunks only above ``_CHUNK_ELEMENTS``), by one of two forms:
+
+    - ``K <= R`` (the Gram no larger than the map): ``M = X^T X - Y^T Y`` from the two float64 Gram matrices, one
+      float64 map at a time (:func:`_float32_gram_difference`); saved: the inputs and the small ``K x K`` M (float32);
+    - ``K > R``: ``S = X + Y`` and ``D = X - Y`` formed in float64 and rounded once to float32
+      (:func:`_float32_sum_and_difference`); no matrix larger than ``min(R, K)^2`` is formed:
+      ``||M||^2 = (<P, E> + <Q, Q^T>)/2`` with the ``R x R`` products ``P = S S^T``, ``E = D D^T``, ``Q = D S^T``
+      (``M = (S^T D + D^T S)/2``, every term proportional to D); saved: S, D and the ``R x R`` products.
+
+    float64 maps keep the exact-difference form, with ``1/|x| - 1/|y| = -<x - y, x + y> / (|x| |y| (|x| + |y|))``,
+    after scaling each map by a power of two (exact) that brings its max-abs near 1 (no over/underflow) and y by
+    the power of two that brings its norm within a factor sqrt(2) of x's (what cancels is then at most ~0.4 of the
+    unit scale), and go through S and D in both cases (:func:`_exact_sum_and_difference`). Without
+    normalization, S and D are formed in the inputs' dtype. NaN/Inf in a map make its value non-finite.
 
     The gradient is the closed form ``dL/dX = 4 X M``, ``dL/dY = -4 Y M``, projected for the normalization
     (``g_x = (g_X - X <X, g_X>)/|x|`` with ``<X, X M> = c_x = <X^T X, M>`` and ``c_y = c_x - L``):
 
-    - ``K <= R``: ``g_x = x' (4 g a_x / |x'|^2) (M - c_x I)`` with ``x' = a_x x`` (the exact power-of-two rescaling,
-      so that neither factor over/underflows), and ``g_y`` alike with ``-M + c_y I``; saved for it: the inputs and
-      the small ``K x K`` matrix M;
-    - ``K > R``: ``4 X M = (P + Q) D + (Q^T + E) S``, ``4 Y M = (P - Q) D + (Q^T - E) S``, ``c_x = <P + Q^T, Q + E>/4``;
-      saved: S, D (what the naive form saves as the normalized maps) and the ``R x R`` products.
+    - ``K <= R``: ``g_x = (x_m C) / |x|`` with ``C = 4 g (M - c_x I) / |x|`` (of the order of ``1/|x|``, so that
+      neither factor over/underflows whatever the scale of x), and ``g_y`` alike with ``-M + c_y I``;
+    - ``K > R``: ``4 X M = (P + Q) D + (Q^T + E) S``, ``4 Y M = (P - Q) D + (Q^T - E) S``, ``c_x = <P + Q^T, Q + E>/4``.
 
     Double backward (``create_graph=True``, e.g. a gradient penalty) differentiates the plain-op form
     :func:`_gram_difference_autograd` of the same value instead of the closed form, from the saved inputs.
@@ -353,72 +345,94 @@ class _GramDifference(torch.autograd.Function):
         rows, cols = (x.shape[-2], x.shape[-1]) if mode == "columns" else (x.shape[-1], x.shape[-2])
         if mode == "positions":
             rows, cols = 1, x.shape[-2] * x.shape[-1]
-        gram_mode = mode if normalize and cols <= rows else None
-        s, d, a_x, a_y, inv_x, inv_y, gram = _sum_and_difference(x.contiguous(), y.contiguous(), normalize, gram_mode)
-        s_m, d_m = _as_matrices(s, mode), _as_matrices(d, mode)
         ctx.mode, ctx.normalize, ctx.small_gram, ctx.input_shape = mode, normalize, cols <= rows, x.shape
+        float32_units = normalize and x.dtype != torch.float64  # unit maps formed in float64
+        if ctx.small_gram and float32_units:
+            m, c_x, inv_x, inv_y = _in_chunks(_float32_gram_difference, x, y, mode)
+            value = m.square().sum(dim=_MAP_DIMS)
+            # M in float32 for the backward (what the float32 S/D form saved; ~1e-7 of the gradient)
+            ctx.save_for_backward(x, y, m.to(x.dtype), inv_x, inv_y, c_x, c_x - value[..., None, None])
+            return value.to(x.dtype)
+        if float32_units:
+            s, d, inv_x, inv_y = _in_chunks(_float32_sum_and_difference, x, y)
+        elif normalize:
+            s, d, inv_x, inv_y = _float64_sum_and_difference(x, y)
+        else:
+            s, d, inv_x, inv_y = x + y, x - y, None, None
+        s_m, d_m = _as_matrices(s, mode), _as_matrices(d, mode)
         if ctx.small_gram:
-            a = torch.matmul(s_m.transpose(-2, -1), d_m)  # (K, K)
+            a = torch.bmm(s_m.transpose(-2, -1), d_m)  # (K, K)
             m = (a + a.transpose(-2, -1)) / 2
-            value = m.square().sum(dim=(-2, -1))
+            value = m.square().sum(dim=_MAP_DIMS)
             c_x = c_y = None
-            if normalize:
-                c_x = (gram * m).sum(dim=(-2, -1), keepdim=True)  # <X^T X, M> with the unit map's Gram
+            if normalize:  # float64 maps: <X^T X, M> with the unit map X = (S + D)/2
+                unit = (s_m + d_m) / 2
+                c_x = _map_dot(torch.bmm(unit.transpose(-2, -1), unit), m)
                 c_y = c_x - value[..., None, None]
-            ctx.save_for_backward(x, y, m, a_x, a_y, inv_x, inv_y, c_x, c_y)
+            ctx.save_for_backward(x, y, m, inv_x, inv_y, c_x, c_y)
             return value
-        p = torch.matmul(s_m, s_m.transpose(-2, -1))  # (R, R)
-        e = torch.matmul(d_m, d_m.transpose(-2, -1))
-        q = torch.matmul(d_m, s_m.transpose(-2, -1))
-        qt = q.transpose(-2, -1)
-        value = ((p * e).sum(dim=(-2, -1)) + (q * qt).sum(dim=(-2, -1))) / 2
-        c_x = c_y = None
-        if normalize:
-            # c_x = <P + Q^T, Q + E>/4 = (<P + E, Q> + <P, E> + <Q^T, Q>)/4, the last two being 2L (E is symmetric)
-            c_x = (((p + e) * q).sum(dim=(-2, -1), keepdim=True) + 2 * value[..., None, None]) / 4
-            c_y = c_x - value[..., None, None]
-        ctx.save_for_backward(x, y, s_m, d_m, p, e, q, a_x, a_y, inv_x, inv_y, c_x, c_y)
-        return value
+        s_t = s_m.transpose(-2, -1)
+        p, e, q = torch.bmm(s_m, s_t), torch.bmm(d_m, d_m.transpose(-2, -1)), torch.bmm(d_m, s_t)  # (R, R)
+        # <P, E> + <Q, Q^T> = 2L
+        twice_value = torch.addcmul(p * e, q, q.transpose(-2, -1)).sum(dim=_MAP_DIMS, keepdim=True)
+        if mode == "rows":  # S, D kept in the maps' layout: the backward multiplies them from the other side
+            s_m, d_m = s, d
+        ctx.save_for_backward(x, y, s_m, d_m, p, e, q, inv_x, inv_y, twice_value)
+        return twice_value.view(-1) / 2
 
     @staticmethod
     def backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None, None, None]:
         mode, need_x, need_y = ctx.mode, ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         if torch.is_grad_enabled():
             return _GramDifference._differentiable_backward(ctx, grad)
-        g = grad[..., None, None]
+        g = grad.view(-1, 1, 1)
         g_x = g_y = None
+        transposed = mode == "rows"  # the maps are the transposed matrices: multiply from the other side, no copies
         if ctx.small_gram:
-            x, y, m, a_x, a_y, inv_x, inv_y, c_x, c_y = ctx.saved_tensors
-            eye = _eye_like(m)
-            if need_x:
-                if c_x is None:
-                    g_x = torch.matmul(_as_matrices(x, mode), 4 * g * m)
-                else:
-                    # x_m (4 g / |x|^2)(M - c_x I) = (x_m C) a_x with C = 4 g a_x inv'^2 (M - c_x I) ~ 1/|x|:
-                    # neither C nor x_m C over/underflows whatever the scale of x
-                    coef = ((4 * a_x * inv_x.square()) * g) * (m - c_x * eye)
-                    g_x = torch.matmul(_as_matrices(x, mode), coef.to(x.dtype)).mul_(a_x.to(x.dtype))
-            if need_y:
-                if c_y is None:
-                    g_y = torch.matmul(_as_matrices(y, mode), -4 * g * m)
-                else:
-                    coef = ((-4 * a_y * inv_y.square()) * g) * (m - c_y * eye)
-                    g_y = torch.matmul(_as_matrices(y, mode), coef.to(y.dtype)).mul_(a_y.to(y.dtype))
+            x, y, m, inv_x, inv_y, c_x, c_y = ctx.saved_tensors
+
+            def times(t: Tensor, coef: Tensor) -> Tensor:  # t_m @ coef in t's layout (coef is symmetric)
+                return torch.bmm(coef, t) if transposed else torch.bmm(_as_matrices(t, mode), coef)
+
+            if inv_x is None:  # as printed: 4 g x_m M, -4 g y_m M
+                g_m = (4 * g) * m
+                g_x = times(x, g_m) if need_x else None
+                g_y = times(y, g_m.neg_()) if need_y else None
+            else:
+                # x_m (4 g / |x|^2)(M - c_x I) = (x_m C) / |x| with C = 4 g (M - c_x I) / |x| ~ 1/|x|: neither C
+                # nor x_m C over/underflows whatever the scale of x
+                eye = torch.eye(m.shape[-1], dtype=m.dtype, device=m.device)
+                if need_x:
+                    coef = ((4 * g) * inv_x) * (m - c_x * eye)
+                    g_x = times(x, coef.to(x.dtype)).mul_(inv_x.to(x.dtype))
+                if need_y:
+                    coef = ((-4 * g) * inv_y) * (m - c_y * eye)
+                    g_y = times(y, coef.to(y.dtype)).mul_(inv_y.to(y.dtype))
         else:
-            _, _, s_m, d_m, p, e, q, a_x, a_y, inv_x, inv_y, c_x, c_y = ctx.saved_tensors
+            _, _, s, d, p, e, q, inv_x, inv_y, twice_value = ctx.saved_tensors
             qt = q.transpose(-2, -1)
+            # <P + Q^T, Q + E> = <P + E, Q> + <P, E> + <Q^T, Q> = <P + E, Q> + 2L (E is symmetric): c_x = that / 4,
+            # c_y = c_x - L; the diagonal shifts below are -2 c_x and 2 c_y
+            base = None if inv_x is None else _map_dot(p + e, q)
             if need_x:
                 # scale * ((P + Q - 2 c_x I) D + (Q^T + E - 2 c_x I) S), scale = g / |x| (float64, then float32)
-                scale = (g * (a_x * inv_x)).to(s_m.dtype)
-                g_x = _two_products(p + q, d_m, qt + e, s_m, None if c_x is None else -2 * c_x, scale)
+                a, b = p + q, qt + e
+                if base is not None:
+                    shift = (base + twice_value).mul_(-0.5)[..., 0]
+                    a.diagonal(dim1=-2, dim2=-1).add_(shift)
+                    b.diagonal(dim1=-2, dim2=-1).add_(shift)
+                scale = g if inv_x is None else (g * inv_x).to(s.dtype)
+                g_x = _two_products(a.mul_(scale), d, b.mul_(scale), s, transposed)
             if need_y:
                 # -scale * ((P - Q + 2 c_y I) D + (Q^T - E - 2 c_y I) S)
-                scale = (-g * (a_y * inv_y)).to(s_m.dtype)
-                g_y = _two_products(p - q, d_m, qt - e, s_m, None if c_y is None else 2 * c_y, scale, -1)
-        if mode == "rows":
-            g_x = None if g_x is None else g_x.transpose(-2, -1)
-            g_y = None if g_y is None else g_y.transpose(-2, -1)
-        elif mode == "positions":
+                a, b = p - q, qt - e
+                if base is not None:
+                    shift = (base - twice_value).mul_(0.5)[..., 0]
+                    a.diagonal(dim1=-2, dim2=-1).add_(shift)
+                    b.diagonal(dim1=-2, dim2=-1).sub_(shift)
+                scale = -g if inv_y is None else (-g * inv_y).to(s.dtype)
+                g_y = _two_products(a.mul_(scale), d, b.mul_(scale), s, transposed)
+        if mode == "positions":
             g_x = None if g_x is None else g_x.reshape(ctx.input_shape)
             g_y = None if g_y is None else g_y.reshape(ctx.input_shape)
         return g_x, g_y, None, None
@@ -485,8 +499,10 @@ def correlation_loss(
     _check_choice(reduction, REDUCTIONS, "reduction")
     _check_weight(weight, student.shape[0])
     dtype = _compute_dtype(student, teacher)
+    batch, channels, height, width = student.shape
     with _full_precision(student):
-        per_sample = _GramDifference.apply(student.to(dtype), teacher.to(dtype), mode, normalize).mean(dim=1)
+        maps = (student.to(dtype).reshape(-1, height, width), teacher.to(dtype).reshape(-1, height, width))
+        per_sample = _GramDifference.apply(*maps, mode, normalize).view(batch, channels).mean(dim=1)
         return _reduce(per_sample, reduction, weight)
 
 
@@ -805,6 +821,35 @@ def _check_loss_options(
     return verification
 
 
+def _latent_terms(
+    pooled: list[tuple[Tensor, Tensor]], lambda_cos: float, lambda_kl: float, temperature: float
+) -> list[tuple[str, float, Tensor]]:
+    """The ``(L, B)`` cosine and KL terms (those with a positive lambda) of L pooled ``(B, C_l)`` pairs: one call
+    of each loss for all layers of the same C (every layer of a ViT: one call in all), rows back in layer order."""
+    groups: dict[int, list[int]] = {}
+    for index, (s, _) in enumerate(pooled):
+        groups.setdefault(s.shape[1], []).append(index)
+    losses = []
+    if lambda_cos > 0:
+        losses.append(("cos", lambda_cos, lambda s, t: pooled_cosine_loss(s, t, reduction="none")))
+    if lambda_kl > 0:
+        losses.append(
+            ("kl", lambda_kl, lambda s, t: temperature_kl_loss(s, t, temperature=temperature, reduction="none"))
+        )
+    batch, order = pooled[0][0].shape[0], [i for indices in groups.values() for i in indices]
+    stacked = [
+        (torch.cat([pooled[i][0] for i in indices]), torch.cat([pooled[i][1] for i in indices]))
+        for indices in groups.values()
+    ]
+    terms = []
+    for key, lam, loss in losses:
+        values = torch.cat([loss(s, t) for s, t in stacked]).view(len(pooled), batch)
+        if order != sorted(order):  # layers of different widths interleaved: put the rows back in layer order
+            values = values[torch.tensor(order, device=values.device).argsort()]
+        terms.append((key, lam, values))
+    return terms
+
+
 def hierarchical_loss(
     student_maps: Sequence[Tensor],
     teacher_maps: Sequence[Tensor],
@@ -887,20 +932,19 @@ def hierarchical_loss(
         if confidence.shape != (batch,):
             raise ValueError(f"confidence must have shape (B,) = ({batch},), got {tuple(confidence.shape)}")
         if _has_data(confidence):
-            low, high = torch.aminmax(confidence.detach())
+            # one host transfer for both bounds (each tensor comparison would be a device sync of its own)
+            low, high = torch.stack(torch.aminmax(confidence.detach())).tolist()
             if low < 0 or high > 1:  # NaN compares False: it passes and propagates
                 raise ValueError(
                     f"confidence must lie in [0, 1] (luminance_confidence's range), got values in "
-                    f"[{low.item():.4g}, {high.item():.4g}]; outside it the weighted loss can go negative"
+                    f"[{low:.4g}, {high:.4g}]; outside it the weighted loss can go negative"
                 )
         confidence = confidence.detach().to(device=device, dtype=dtype)
     mode = verification if confidence is not None else None
     weight = confidence if mode == "weight" else None
     scale = confidence.view(-1, 1, 1, 1) if mode in ("scale_student", "scale_teacher") else None
 
-    zero = torch.zeros((), dtype=dtype, device=device)
-    sums = {"map": zero, "cos": zero, "kl": zero}
-    per_layer = []
+    correlations, pooled = [], []
     with _full_precision(student_maps[0]):
         for s, t in zip(student_maps, teacher_maps, strict=True):
             s, t = s.to(dtype), t.to(dtype)
@@ -908,30 +952,30 @@ def hierarchical_loss(
                 s = s * scale
             elif mode == "scale_teacher":
                 t = t * scale
-            layer = {}
             if lambda_map > 0:
-                layer["map"] = correlation_loss(s, t, mode=corr_mode, normalize=normalize, reduction="none")
+                correlations.append(correlation_loss(s, t, mode=corr_mode, normalize=normalize, reduction="none"))
             if lambda_cos > 0 or lambda_kl > 0:
-                s_pooled, t_pooled = global_pool(s), global_pool(t)  # Eq. 4, shared by both latent terms
-                if lambda_cos > 0:
-                    layer["cos"] = pooled_cosine_loss(s_pooled, t_pooled, reduction="none")
-                if lambda_kl > 0:
-                    layer["kl"] = temperature_kl_loss(s_pooled, t_pooled, temperature=temperature, reduction="none")
-            lambdas = {"map": lambda_map, "cos": lambda_cos, "kl": lambda_kl}
-            combined = torch.zeros(batch, dtype=dtype, device=device)
-            for key, values in layer.items():
-                if weight is not None:
-                    values = values * weight
-                sums[key] = sums[key] + values.sum()
-                combined = combined + lambdas[key] * values
-            per_layer.append(combined.mean())
-    count = batch * len(student_maps)
-    per_layer_t = torch.stack(per_layer)
+                pooled.append((global_pool(s), global_pool(t)))  # Eq. 4, shared by both latent terms
+        # (L, B) per term and lambda; the latent terms of all layers in one call (they are per-row functions)
+        terms = []
+        if correlations:
+            terms.append(("map", lambda_map, torch.stack(correlations)))
+        if pooled:
+            terms += _latent_terms(pooled, lambda_cos, lambda_kl, temperature)
+        count = batch * len(student_maps)
+        sums, combined = {}, None
+        for key, lam, values in terms:
+            if weight is not None:
+                values = values * weight
+            sums[key] = values.sum() / count
+            combined = lam * values if combined is None else combined.add(values, alpha=lam)
+        per_layer_t = combined.mean(dim=1)
+    zero = torch.zeros((), dtype=dtype, device=device)
     return SupervisionOutput(
         loss=per_layer_t.mean(),
-        map_loss=sums["map"] / count,
-        cos_loss=sums["cos"] / count,
-        kl_loss=sums["kl"] / count,
+        map_loss=sums.get("map", zero),
+        cos_loss=sums.get("cos", zero),
+        kl_loss=sums.get("kl", zero),
         per_layer=per_layer_t,
         confidence=confidence,
     )
