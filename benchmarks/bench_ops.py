@@ -36,10 +36,10 @@ import time
 from collections.abc import Callable, Sequence
 
 import torch
-from _measure import human_bytes, machine_description, peak_bytes, print_table_header
-from bench_losses import interleaved_rounds, load_functional
 from torch.utils._python_dispatch import TorchDispatchMode
 
+from _measure import human_bytes, machine_description, peak_bytes, print_table_header
+from bench_losses import interleaved_rounds, load_functional
 from thermo_distill.functional import hierarchical_loss
 
 PAPER_SIZE = (6, 768, 16, 40)

@@ -423,6 +423,20 @@ def test_autocast_bf16_cpu_returns_float32():
     assert torch.isfinite(s.grad).all()
 
 
+@pytest.mark.parametrize("shape", [(2, 8, 6, 4), (2, 8, 4, 6)])  # K <= R (Gram form) and K > R (S/D form)
+@pytest.mark.parametrize("mode", ["columns", "rows"])
+def test_autocast_backward_matches_float32(shape, mode):
+    # backward() called inside the autocast region runs the closed-form backward there too: its products must stay
+    # float32 (before: bmm went to bf16 and the in-place baddbmm_ on it refused the float32 operands)
+    s, t = perturbed_pair(shape, 0.1, seed=13)
+    s.requires_grad_(True)
+    want = torch.autograd.grad(F.correlation_loss(s, t, mode=mode), s)[0]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = torch.autograd.grad(F.correlation_loss(s, t, mode=mode), s)[0]
+    assert got.dtype == torch.float32
+    torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-9)
+
+
 def test_torch_compile_fullgraph():
     # inductor on the hot path (the correlation loss), graph capture without code generation for the others:
     # what can fail is tracing (graph breaks), and inductor's C++ build costs ~20 s per function on 2 cores.

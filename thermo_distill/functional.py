@@ -382,9 +382,16 @@ class _GramDifference(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None, None, None]:
+        # a backward called inside an autocast region runs in it (CPU: on the caller's thread): without this, bmm
+        # would go to bf16/fp16 and the in-place baddbmm_ on its result would refuse the float32 operands
+        with _full_precision(grad):
+            if torch.is_grad_enabled():
+                return _GramDifference._differentiable_backward(ctx, grad)
+            return _GramDifference._closed_form_backward(ctx, grad)
+
+    @staticmethod
+    def _closed_form_backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None, None, None]:
         mode, need_x, need_y = ctx.mode, ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        if torch.is_grad_enabled():
-            return _GramDifference._differentiable_backward(ctx, grad)
         g = grad.view(-1, 1, 1)
         g_x = g_y = None
         transposed = mode == "rows"  # the maps are the transposed matrices: multiply from the other side, no copies
