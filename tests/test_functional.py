@@ -659,6 +659,50 @@ def test_hierarchical_loss_op_count_is_that_of_one_layer_per_layer():
     assert two - one < 100  # a layer: its correlation (~60 ops), two poolings and the stacking
 
 
+class _HostReads(TorchDispatchMode):
+    """Records the ops that copy a tensor's value to the host (``.item()``, ``.tolist()``, ``bool(t)``)."""
+
+    def __init__(self):
+        super().__init__()
+        self.reads = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func is torch.ops.aten._local_scalar_dense.default:
+            self.reads.append(func)
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("verification", ["weight", "scale_student", "scale_teacher"])
+def test_hierarchical_loss_clamps_the_confidence(verification):
+    # data never stops a run: a confidence outside [0, 1] is clamped to it, not refused mid-training (before: a
+    # ValueError after a host read of its bounds on every call); the loss cannot go negative (a confidence of -1
+    # once gave -0.46), and the result is that of the clamped confidence, which the output carries
+    s, t = perturbed_pair((2, 4, 4, 6), 0.5, seed=11)
+    layers = ([s, s.flip(-1)], [t, t.flip(-1)])
+    for bad, clamped in (([-1.0, 0.5], [0.0, 0.5]), ([0.5, 1.5], [0.5, 1.0]), ([-3.0, 80.0], [0.0, 1.0])):
+        out = F.hierarchical_loss(*layers, confidence=torch.tensor(bad), verification=verification)
+        want = F.hierarchical_loss(*layers, confidence=torch.tensor(clamped), verification=verification)
+        assert out.loss.item() >= 0
+        torch.testing.assert_close(out.loss, want.loss, rtol=0, atol=0)
+        torch.testing.assert_close(out.per_layer, want.per_layer, rtol=0, atol=0)
+        torch.testing.assert_close(out.confidence, torch.tensor(clamped))
+    nan = F.hierarchical_loss(*layers, confidence=torch.tensor([math.nan, 0.5]), verification=verification)
+    assert math.isnan(nan.loss.item())  # NaN is not clamped away: it propagates
+
+
+def test_hierarchical_loss_reads_no_value_to_the_host():
+    # no host synchronization in the forward or the backward, with a confidence in range or not
+    s, t = perturbed_pair((2, 4, 6, 5), 0.5, seed=12)
+    for confidence in (torch.tensor([0.3, 0.9]), torch.tensor([-1.0, 2.0]), None):
+        student = [s.clone().requires_grad_(True), s.flip(-1).requires_grad_(True)]
+        with _HostReads() as host:
+            F.hierarchical_loss(student, [t, t.flip(-1)], confidence=confidence).loss.backward()
+        assert host.reads == []
+    with _HostReads() as host:  # the recorder sees a host read
+        s.sum().item()
+    assert len(host.reads) == 1
+
+
 @pytest.mark.parametrize("corr_mode", ["columns", "positions"])
 def test_hierarchical_loss_compiles_without_graph_breaks(corr_mode):
     # graph capture of the whole objective, forward and backward, fullgraph (a graph break is an error; aot_eager:
@@ -668,7 +712,7 @@ def test_hierarchical_loss_compiles_without_graph_breaks(corr_mode):
     shapes = [(2, 4, 3, 5), (2, 6, 5, 3), (2, 4, 3, 5)]
     student = [torch.randn(shape, generator=g, requires_grad=True) for shape in shapes]
     teacher = [10 * torch.randn(shape, generator=g) for shape in shapes]
-    confidence = torch.tensor([0.3, 0.8])
+    confidence = torch.tensor([0.3, 1.8])  # clamped in the graph, like any value
 
     def loss(s, t, c):
         return F.hierarchical_loss(s, t, corr_mode=corr_mode, confidence=c).loss

@@ -298,13 +298,14 @@ def test_confidence_max_value_inf_fails_at_construction():
 # ----------------------------------------------------------------------------------------------------
 # item 11: values that make no sense; double backward
 # ----------------------------------------------------------------------------------------------------
-def test_confidence_outside_unit_interval_is_refused():
-    """Before: a confidence of -1 made the weighted loss negative (-0.46)."""
+def test_confidence_outside_unit_interval_cannot_make_the_loss_negative():
+    """Before: a confidence of -1 made the weighted loss negative (-0.46). It is clamped to [0, 1] (not refused:
+    data never stops a run; HierarchicalSupervision names a wrong confidence= on its first calls)."""
     s, t = perturbed_pair((2, 4, 4, 6), 0.5, seed=11)
-    for bad in ([-1.0, 0.5], [0.5, 1.5]):
-        with pytest.raises(ValueError, match=r"confidence must lie in \[0, 1\]"):
-            F.hierarchical_loss([s], [t], confidence=torch.tensor(bad))
-    F.hierarchical_loss([s], [t], confidence=torch.tensor([0.0, 1.0]))  # the bounds are fine
+    for bad, clamped in (([-1.0, 0.5], [0.0, 0.5]), ([0.5, 1.5], [0.5, 1.0])):
+        out = F.hierarchical_loss([s], [t], confidence=torch.tensor(bad))
+        assert out.loss.item() >= 0
+        assert out.loss.item() == F.hierarchical_loss([s], [t], confidence=torch.tensor(clamped)).loss.item()
 
 
 def test_all_lambdas_zero_is_refused():

@@ -893,7 +893,11 @@ def hierarchical_loss(
         temperature: T of Eq. 6.
         corr_mode: ``mode`` of :func:`correlation_loss`.
         normalize: ``normalize`` of :func:`correlation_loss`.
-        confidence: per-sample RGB confidence :math:`C_{RGB}` (:func:`luminance_confidence`).
+        confidence: per-sample RGB confidence :math:`C_{RGB}` in [0, 1] (:func:`luminance_confidence`'s range).
+            Its values are not inspected (no host synchronization; no batch can stop a training run): values
+            outside [0, 1] are clamped to it (NaN stays NaN), and the clamped confidence is what ``weight``/``scale``
+            use and what the output's ``confidence`` holds. ``HierarchicalSupervision`` compares a ``confidence=``
+            of its first calls with [0, 1] and names a wrong one.
         verification: ``"weight"`` | ``"scale_student"`` | ``"scale_teacher"`` | None.
 
     Shape:
@@ -938,15 +942,9 @@ def hierarchical_loss(
         _check_float(confidence, "confidence")
         if confidence.shape != (batch,):
             raise ValueError(f"confidence must have shape (B,) = ({batch},), got {tuple(confidence.shape)}")
-        if _has_data(confidence):
-            # one host transfer for both bounds (each tensor comparison would be a device sync of its own)
-            low, high = torch.stack(torch.aminmax(confidence.detach())).tolist()
-            if low < 0 or high > 1:  # NaN compares False: it passes and propagates
-                raise ValueError(
-                    f"confidence must lie in [0, 1] (luminance_confidence's range), got values in "
-                    f"[{low:.4g}, {high:.4g}]; outside it the weighted loss can go negative"
-                )
-        confidence = confidence.detach().to(device=device, dtype=dtype)
+        # clamped, never inspected: a check of the values would be a host sync on every call and would let one
+        # batch stop a run; outside [0, 1] the weighted loss could go negative (NaN stays NaN and propagates)
+        confidence = confidence.detach().to(device=device, dtype=dtype).clamp(0.0, 1.0)
     mode = verification if confidence is not None else None
     weight = confidence if mode == "weight" else None
     scale = confidence.view(-1, 1, 1, 1) if mode in ("scale_student", "scale_teacher") else None
