@@ -46,6 +46,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader
 
 import _examples  # noqa: F401  (examples/ on sys.path: the rgbhs package)
+from _study import load_results, mean_std, parse_conditions, save_json, sign_rule
 from proxy_study import alignment
 from rgbhs import cli, runtime
 from rgbhs import config as run_config
@@ -381,12 +382,6 @@ def run_seed(
 
 
 # ------------------------------------------------------------------------------------------------ the study
-def _save_json(path: Path, data: Mapping[str, Any]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
-
-
 def default_protocol() -> dict[str, Any]:
     teacher = pretraining.TeacherConfig()
     return {
@@ -414,35 +409,23 @@ def run_control(
     """Run every (condition, seed) not yet in ``out/results.json``; ``tree(seed)`` gives the seed's synthetic root."""
     out.mkdir(parents=True, exist_ok=True)
     path = out / "results.json"
-    data = json.loads(path.read_text()) if path.is_file() else {"protocol": dict(protocol), "runs": {}}
-    if data["protocol"] != dict(protocol):
-        raise ValueError(f"{path} holds another protocol ({data['protocol']}); give another --out or delete it")
+    data = load_results(path, protocol, runs={})
     data["teacher_file"] = str(teacher)
 
     def save(key: str, row: dict[str, Any]) -> None:
         data["runs"][key] = row
-        _save_json(path, data)
+        save_json(path, data)
 
     for seed in protocol["seeds"]:
         run_seed(seed, protocol, teacher, tree(seed), protocol["conditions"], data["runs"], save=save, log=log)
-    _save_json(path, data)
+    save_json(path, data)
     return path
 
 
 # ------------------------------------------------------------------------------------------------ the report
-def _mean_std(values: Sequence[float]) -> tuple[float, float]:
-    return statistics.fmean(values), (statistics.stdev(values) if len(values) > 1 else float("nan"))
-
-
 def _tag(diffs: Sequence[float]) -> str:
-    """The first study's rule: |mean| > std over seeds and every seed of the same sign (negative = lower error)."""
-    if len(diffs) < 2:
-        return ""
-    m, sd = _mean_std(diffs)
-    signs = {math.copysign(1, d) for d in diffs if d != 0}
-    if abs(m) > sd and signs == {math.copysign(1, m)}:
-        return " **lower**" if m < 0 else " **higher**"
-    return ""
+    """The first study's rule (``_study.sign_rule``; negative = lower error)."""
+    return sign_rule(diffs, " **lower**", " **higher**")
 
 
 def report(data: Mapping[str, Any], out: Path | None = None) -> str:
@@ -459,8 +442,8 @@ def report(data: Mapping[str, Any], out: Path | None = None) -> str:
         lines += ["|---|---|" + "---|" * (len(SPLITS) + 1)]
         for c in order:
             runs = groups[c].values()
-            cells = ["{:.4f} +- {:.4f}".format(*_mean_std([r[probe][s]["rmse_log"] for r in runs])) for s in SPLITS]
-            cells.append("{:.4f} +- {:.4f}".format(*_mean_std([r[probe]["avg"]["abs_rel"] for r in runs])))
+            cells = ["{:.4f} +- {:.4f}".format(*mean_std([r[probe][s]["rmse_log"] for r in runs])) for s in SPLITS]
+            cells.append("{:.4f} +- {:.4f}".format(*mean_std([r[probe]["avg"]["abs_rel"] for r in runs])))
             lines.append(f"| {c} | {len(groups[c])} | " + " | ".join(cells) + " |")
         lines.append("")
         for base in ("align_random_teacher", "random"):
@@ -476,7 +459,7 @@ def report(data: Mapping[str, Any], out: Path | None = None) -> str:
                 cells = []
                 for s in SPLITS:
                     diffs = [groups[c][k][probe][s]["rmse_log"] - groups[base][k][probe][s]["rmse_log"] for k in seeds]
-                    m, sd = _mean_std(diffs)
+                    m, sd = mean_std(diffs)
                     cells.append(f"{m:+.4f} +- {sd:.4f}{_tag(diffs)}")
                 lines.append(f"| {c} | {len(seeds)} | " + " | ".join(cells) + " |")
             lines.append("")
@@ -540,11 +523,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.frames is not None:
         protocol["frames"] = a.frames
     if a.conditions is not None:
-        chosen = [c.strip() for c in a.conditions.split(",") if c.strip()]
-        unknown = [c for c in chosen if c not in CONDITIONS]
-        if unknown:
-            raise ValueError(f"--conditions: unknown {unknown}; expected names from {list(CONDITIONS)}")
-        protocol["conditions"] = chosen
+        protocol["conditions"] = parse_conditions(a.conditions, CONDITIONS)
     if a.teacher is not None:
         protocol["teacher"] = {"file": str(a.teacher)}
         teacher = a.teacher

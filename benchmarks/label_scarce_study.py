@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import statistics
 import subprocess
@@ -46,6 +45,7 @@ import torch
 from PIL import Image
 
 import _examples  # noqa: F401  (examples/ on sys.path: the rgbhs package)
+from _study import load_results, mean_std, parse_conditions, save_json, sign_rule
 from rgbhs import build, cli, runtime
 from rgbhs import config as run_config
 from rgbhs.checkpoint import load_checkpoint
@@ -203,12 +203,6 @@ def _read_run(output: Path) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------------------------ the study
-def _save(path: Path, data: Mapping[str, Any]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
-
-
 def default_protocol() -> dict[str, Any]:
     return {
         "conditions": list(CONDITIONS),
@@ -238,9 +232,7 @@ def run_study(
     """
     out.mkdir(parents=True, exist_ok=True)
     path = out / "results.json"
-    data = json.loads(path.read_text()) if path.is_file() else {"protocol": dict(protocol), "runs": {}, "trees": {}}
-    if data["protocol"] != dict(protocol):
-        raise ValueError(f"{path} holds another protocol ({data['protocol']}); give another --out or delete it")
+    data = load_results(path, protocol, runs={}, trees={})
     rt = runtime.Runtime()
     roots: dict[int, Path] = {}
     for seed in protocol["seeds"]:
@@ -299,7 +291,7 @@ def run_study(
         }
         with lock:
             data["runs"][key] = row
-            _save(path, data)
+            save_json(path, data)
         m = row["metrics"]
         log(
             f"{key:<18} AbsRel day {m['test_day']['abs_rel']:.4f} night {m['test_night']['abs_rel']:.4f} rain "
@@ -323,24 +315,14 @@ def run_study(
     with ThreadPoolExecutor(max_workers=parallel) as pool:
         for future in [pool.submit(one, job) for job in todo]:
             future.result()
-    _save(path, data)
+    save_json(path, data)
     return path
 
 
 # ------------------------------------------------------------------------------------------------ the report
-def _mean_std(values: Sequence[float]) -> tuple[float, float]:
-    return statistics.fmean(values), (statistics.stdev(values) if len(values) > 1 else float("nan"))
-
-
 def _verdict(diffs: Sequence[float]) -> str:
-    """The first study's rule: |mean| > std over seeds and every seed of the same sign (negative = lower error)."""
-    if len(diffs) < 2:
-        return ""
-    m, sd = _mean_std(diffs)
-    signs = {math.copysign(1, d) for d in diffs if d != 0}
-    if abs(m) > sd and signs == {math.copysign(1, m)}:
-        return " **better**" if m < 0 else " **worse**"
-    return ""
+    """The first study's rule (``_study.sign_rule``; negative = lower error)."""
+    return sign_rule(diffs, " **better**", " **worse**")
 
 
 def _label(fraction: float) -> str:
@@ -376,13 +358,11 @@ def report(data: Mapping[str, Any], out: Path | None = None) -> str:
             if not runs:
                 continue
             cells = [
-                "{:.4f} +- {:.4f}".format(*_mean_std([r["metrics"][s]["abs_rel"] for r in runs.values()]))
+                "{:.4f} +- {:.4f}".format(*mean_std([r["metrics"][s]["abs_rel"] for r in runs.values()]))
                 for s in SPLITS
             ]
             for metric in ("rmse", "delta1"):
-                cells.append(
-                    "{:.4f} +- {:.4f}".format(*_mean_std([r["metrics"]["avg"][metric] for r in runs.values()]))
-                )
+                cells.append("{:.4f} +- {:.4f}".format(*mean_std([r["metrics"]["avg"][metric] for r in runs.values()])))
             best = ", ".join(str(runs[k]["best_epoch"]) for k in sorted(runs))
             wall = statistics.fmean(r["wall_seconds"] for r in runs.values())
             lines.append(f"| {c} | {_label(f)} | {len(runs)} | " + " | ".join(cells) + f" | {best} | {wall:.0f} |")
@@ -402,7 +382,7 @@ def report(data: Mapping[str, Any], out: Path | None = None) -> str:
             d = paired(groups, (a, f), (b, f))
             if not d["avg"]:
                 continue
-            cells = [f"{_mean_std(d[s])[0]:+.4f} +- {_mean_std(d[s])[1]:.4f}{_verdict(d[s])}" for s in SPLITS]
+            cells = [f"{mean_std(d[s])[0]:+.4f} +- {mean_std(d[s])[1]:.4f}{_verdict(d[s])}" for s in SPLITS]
             per = ", ".join(f"{x:+.4f}" for x in d["avg"])
             lines.append(f"| {a} - {b} | {_label(f)} | {len(d['avg'])} | " + " | ".join(cells) + f" | {per} |")
     lines += [
@@ -419,7 +399,7 @@ def report(data: Mapping[str, Any], out: Path | None = None) -> str:
             d = paired(groups, (c, f), (c, 1.0))
             if not d["avg"]:
                 continue
-            cells = [f"{_mean_std(d[s])[0]:+.4f} +- {_mean_std(d[s])[1]:.4f}{_verdict(d[s])}" for s in SPLITS]
+            cells = [f"{mean_std(d[s])[0]:+.4f} +- {mean_std(d[s])[1]:.4f}{_verdict(d[s])}" for s in SPLITS]
             per = ", ".join(f"{x:+.4f}" for x in d["avg"])
             lines.append(f"| {c}@{_label(f)} - {c}@1 | {len(d['avg'])} | " + " | ".join(cells) + f" | {per} |")
     lines += ["", "**better** / **worse**: |mean| larger than the std over seeds and every seed of the same sign."]
@@ -485,11 +465,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.fractions is not None:
         protocol["fractions"] = a.fractions
     if a.conditions is not None:
-        chosen = [c.strip() for c in a.conditions.split(",") if c.strip()]
-        unknown = [c for c in chosen if c not in CONDITIONS]
-        if unknown:
-            raise ValueError(f"--conditions: unknown {unknown}; expected names from {list(CONDITIONS)}")
-        protocol["conditions"] = chosen
+        protocol["conditions"] = parse_conditions(a.conditions, CONDITIONS)
     if a.extra_flags:
         protocol["extra_flags"] = a.extra_flags.split()
     if a.teacher is not None:

@@ -42,6 +42,7 @@ from torch import Tensor, nn
 from torch.utils.data import DistributedSampler, Subset
 
 import _examples  # noqa: F401  (examples/ on sys.path: the rgbhs package)
+from _study import load_results, mean_std, parse_conditions, save_json, sign_rule
 from rgbhs import build, cli, runtime
 from rgbhs import config as run_config
 from rgbhs import evaluate as evaluation
@@ -255,19 +256,11 @@ def _load_tests(args: argparse.Namespace, root: Path, rt: runtime.Runtime) -> di
 
 
 # ------------------------------------------------------------------------------------------------ the study
-def _save(path: Path, data: Mapping[str, Any]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
-
-
 def run_study(protocol: Mapping[str, Any], out: Path, *, teacher: Path | None = None, log: Any = print) -> Path:
     """Run every (seed, condition, fraction) not yet in ``out/results.json``; returns the JSON path."""
     out.mkdir(parents=True, exist_ok=True)
     path = out / "results.json"
-    data = json.loads(path.read_text()) if path.is_file() else {"protocol": dict(protocol), "runs": {}, "init": {}}
-    if data["protocol"] != dict(protocol):
-        raise ValueError(f"{path} holds another protocol ({data['protocol']}); give another --out or delete it")
+    data = load_results(path, protocol, runs={}, init={})
     rt = runtime.Runtime()
     study_start = time.perf_counter()
     if teacher is None:
@@ -310,14 +303,14 @@ def run_study(protocol: Mapping[str, Any], out: Path, *, teacher: Path | None = 
             )
             result["wall_seconds"] = time.perf_counter() - start
             data["runs"][run_key(condition, fraction, seed)] = result
-            _save(path, data)
+            save_json(path, data)
             m = result["metrics"]
             log(
                 f"{run_key(condition, fraction, seed):<16} AbsRel day {m['test_day']['abs_rel']:.4f} night "
                 f"{m['test_night']['abs_rel']:.4f} rain {m['test_rainy']['abs_rel']:.4f} avg {m['avg']['abs_rel']:.4f}"
                 f"  ({result['wall_seconds']:.0f} s; study {time.perf_counter() - study_start:.0f} s)"
             )
-    _save(path, data)
+    save_json(path, data)
     return path
 
 
@@ -337,14 +330,10 @@ def merge_results(out: Path, sources: Sequence[Path]) -> None:
         data["runs"].update(other["runs"])
         data["init"].update(other["init"])
         data["protocol"]["seeds"] = sorted(set(data["protocol"]["seeds"]) | set(other["protocol"]["seeds"]))
-    _save(path, data)
+    save_json(path, data)
 
 
 # ------------------------------------------------------------------------------------------------ the report
-def _mean_std(values: Sequence[float]) -> tuple[float, float]:
-    return statistics.fmean(values), (statistics.stdev(values) if len(values) > 1 else float("nan"))
-
-
 def _groups(data: Mapping[str, Any]) -> dict[tuple[str, float], dict[int, Mapping[str, Any]]]:
     groups: dict[tuple[str, float], dict[int, Mapping[str, Any]]] = {}
     for run in data["runs"].values():
@@ -369,7 +358,7 @@ def report(data: Mapping[str, Any], out: Path) -> str:
         cells = []
         for metric, _, _ in METRICS:
             for s in SPLITS:
-                m, sd = _mean_std([r["metrics"][s][metric] for r in runs.values()])
+                m, sd = mean_std([r["metrics"][s][metric] for r in runs.values()])
                 cells.append(f"{m:.4f} +- {sd:.4f}")
         lines.append(f"| {_label(*key)} | {len(runs)} | " + " | ".join(cells) + " |")
 
@@ -381,12 +370,8 @@ def report(data: Mapping[str, Any], out: Path) -> str:
         cells = []
         for s in SPLITS:
             diffs = [groups[a][k]["metrics"][s]["abs_rel"] - groups[b][k]["metrics"][s]["abs_rel"] for k in seeds]
-            m, sd = _mean_std(diffs)
-            signs = {math.copysign(1, d) for d in diffs if d != 0}
-            counts = m < 0 and len(seeds) > 1 and abs(m) > sd and signs == {-1.0}
-            worse = m > 0 and len(seeds) > 1 and abs(m) > sd and signs == {1.0}
-            tag = " **better**" if counts else (" **worse**" if worse else "")
-            cells.append(f"{m:+.4f} +- {sd:.4f}{tag}")
+            m, sd = mean_std(diffs)
+            cells.append(f"{m:+.4f} +- {sd:.4f}{sign_rule(diffs, ' **better**', ' **worse**')}")
         rows.append(f"| {title} | {len(seeds)} | " + " | ".join(cells) + " |")
         return rows
 
@@ -482,7 +467,7 @@ def _figure(
     for j, s in enumerate(SPLITS):
         means, stds = [], []
         for key in order:
-            m, sd = _mean_std([r["metrics"][s]["abs_rel"] for r in groups[key].values()])
+            m, sd = mean_std([r["metrics"][s]["abs_rel"] for r in groups[key].values()])
             means.append(m)
             stds.append(0.0 if math.isnan(sd) else sd)
         xs = [i + (j - (len(SPLITS) - 1) / 2) * width for i in range(len(order))]
@@ -550,11 +535,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.img_size is not None:
         protocol["img_size"] = list(a.img_size)
     if a.conditions is not None:
-        chosen = [c.strip() for c in a.conditions.split(",") if c.strip()]
-        unknown = [c for c in chosen if c not in CONDITIONS]
-        if unknown:
-            raise ValueError(f"--conditions: unknown {unknown}; expected names from {list(CONDITIONS)}")
-        protocol["conditions"] = chosen
+        protocol["conditions"] = parse_conditions(a.conditions, CONDITIONS)
     if a.teacher is not None:
         protocol["teacher"] = {"file": str(a.teacher)}
     start = time.perf_counter()
