@@ -861,4 +861,4 @@ def test_teacher_in_bf16_while_the_losses_stay_float32() -> None:
     reference = build.TrainNet(student, default, stereo=False).train()(_tiny_batch())  # (no_grad captures nothing)
     default.remove()
     for name in ("map_loss", "cos_loss", "kl_loss"):  # bf16 keeps ~3 significant digits of the teacher's maps
-        assert float(losses[name].detach()) == pytest.approx(float(reference[name]), rel=0.05), name
+        assert float(losses[name].detach()) == pytest.approx(float(reference[name].detach()), rel=0.05), name

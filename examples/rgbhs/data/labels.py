@@ -29,8 +29,8 @@ def labelled_indices(args: argparse.Namespace, samples: Sequence[tuple[str, str]
 
     Example:
         >>> ns = argparse.Namespace(labelled_fraction=0.25, labelled_frames=None)
-        >>> labelled_indices(ns, [("s", f"{i:06d}") for i in range(10)])
-        [0, 3, 6, 8]
+        >>> labelled_indices(ns, [("s", f"{i:06d}") for i in range(16)])
+        [0, 4, 8, 12]
 
     Raises:
         ValueError: a line that is not ``SEQUENCE FRAME``, a listed frame that is not in the train split, or a
