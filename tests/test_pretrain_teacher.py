@@ -103,11 +103,12 @@ def test_config_key_and_errors() -> None:
         pretraining.TeacherConfig(num_images=0)
 
 
-def test_cached_teacher_reuses_and_rebuilds(tiny_teacher: dict, tmp_path: Path, monkeypatch) -> None:
-    config = pretraining.TeacherConfig(**TINY)
-    calls = []
+def _fake_pretraining(tiny_teacher: dict, monkeypatch) -> list[Path]:
+    """Replace ``pretrain_teacher`` by a copy of the tiny teacher; the returned list records each call's path (the
+    real pretraining is tested above; the cache tests ask only whether it is called)."""
+    calls: list[Path] = []
 
-    def fake(cfg, path, *, log):  # the real pretraining is tested above; here only whether it is called
+    def fake(cfg, path, *, log):
         calls.append(Path(path))
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         Path(path).write_bytes(tiny_teacher["path"].read_bytes())
@@ -116,6 +117,12 @@ def test_cached_teacher_reuses_and_rebuilds(tiny_teacher: dict, tmp_path: Path, 
         return side
 
     monkeypatch.setattr(pretraining, "pretrain_teacher", fake)
+    return calls
+
+
+def test_cached_teacher_reuses_and_rebuilds(tiny_teacher: dict, tmp_path: Path, monkeypatch) -> None:
+    config = pretraining.TeacherConfig(**TINY)
+    calls = _fake_pretraining(tiny_teacher, monkeypatch)
     path, _ = pretraining.cached_teacher(config, tmp_path, log=lambda *a: None)
     assert path == tmp_path / config.key() / "teacher.pt" and len(calls) == 1
     pretraining.cached_teacher(config, tmp_path, log=lambda *a: None)
@@ -144,17 +151,7 @@ def test_cache_key_follows_the_code_that_renders_and_trains_the_teacher(
             assert config.key() != key, name
         assert config.key() == key
     # The cache follows the key: a teacher of the old renderer is not reused, the new one is pretrained.
-    calls = []
-
-    def fake(cfg, path, *, log):
-        calls.append(Path(path))
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_bytes(tiny_teacher["path"].read_bytes())
-        side = {**tiny_teacher["result"], "config": cfg.to_dict()}
-        Path(path).with_suffix(".json").write_text(json.dumps(side))
-        return side
-
-    monkeypatch.setattr(pretraining, "pretrain_teacher", fake)
+    calls = _fake_pretraining(tiny_teacher, monkeypatch)
     old, _ = pretraining.cached_teacher(config, tmp_path / "cache", log=lambda *a: None)
     render = importlib.import_module("rgbhs.synthetic.render")
     changed = tmp_path / "render_changed.py"
