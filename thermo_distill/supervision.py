@@ -620,8 +620,7 @@ class HierarchicalSupervision(nn.Module):
             confidence = None
         elif confidence is None:
             confidence = self.confidence_fn(self.unnormalized(rgb))
-        elif isinstance(confidence, Tensor) and confidence.is_floating_point():
-            confidence = confidence.detach().clamp(0.0, 1.0)  # its range was checked on the first calls
+        # A given confidence's range was checked on the first calls; hierarchical_loss detaches and clamps it.
         return hierarchical_loss(pairs_s, pairs_t, confidence=confidence, **self.loss_options)
 
     # ---------------------------------------------------------------------------------------------------------------
