@@ -98,7 +98,7 @@ def test_graph_check_finds_a_cycle() -> None:
 @pytest.mark.parametrize("folder", ["examples/rgbhs", "thermo_distill"])
 def test_no_module_is_a_second_application(folder: str) -> None:
     sizes = {p.relative_to(ROOT).as_posix(): len(p.read_text().splitlines()) for p in (ROOT / folder).rglob("*.py")}
-    limit = 450 if folder == "examples/rgbhs" else 1000  # ~400 lines a module in the application
+    limit = 420 if folder == "examples/rgbhs" else 1000  # ~400 lines a module in the application
     assert {k: v for k, v in sizes.items() if v > limit} == {}
 
 

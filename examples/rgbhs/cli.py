@@ -5,21 +5,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from rgbhs.checkpoint import plain_value
+from rgbhs.checks import check_resume_flags, device_type, preset_for, validate_args, validate_precision
 from rgbhs.config import (
-    ARCHITECTURE,
     PLAIN_DEFAULTS,
     REAL_DEFAULTS,
     RESTORED,
     SYNTHETIC_CONFIG,
     TEACHER_DTYPE_CHOICES,
     VERIFICATION_CHOICES,
-    alignment_lambdas,
     amp_choice,
     apply_config,
     device_supports_bf16,
@@ -30,7 +27,6 @@ from rgbhs.config import (
 from rgbhs.data.loader import WORKERS_CAP
 from rgbhs.data.ms2 import PREPROCESS_CHOICES
 from rgbhs.models.config import MATCHING_FEATURES
-from thermo_distill.functional import MIN_TEMPERATURE
 
 
 def _json_object(text: str) -> dict[str, Any]:
@@ -283,7 +279,7 @@ def resolve_args(args: argparse.Namespace, saved: Mapping[str, Any] | None = Non
     out = argparse.Namespace(**vars(args))
     out.explicit = sorted(k for k, v in vars(args).items() if v is not None)
     if saved and getattr(args, "resume", None) is not None:
-        _check_resume_flags(out, saved)
+        check_resume_flags(out, saved)
     if saved:
         for key in RESTORED:
             if key == "synthetic" and out.data_root is not None:
@@ -291,7 +287,7 @@ def resolve_args(args: argparse.Namespace, saved: Mapping[str, Any] | None = Non
             if getattr(out, key, None) is None and key in saved and saved[key] is not None:
                 value = saved[key]
                 if key == "amp":
-                    value = restored_amp(value, _device_type())
+                    value = restored_amp(value, device_type())
                 setattr(out, key, Path(value) if key == "teacher_weights" else value)
     for key, value in PLAIN_DEFAULTS.items():
         if getattr(out, key) is None:
@@ -307,133 +303,13 @@ def resolve_args(args: argparse.Namespace, saved: Mapping[str, Any] | None = Non
     if out.teacher_backbone is None:
         out.teacher_backbone = out.backbone
     if out.preset is None:
-        out.preset = _preset_for(out.backbone)
+        out.preset = preset_for(out.backbone)
     out.img_size = tuple(int(s) for s in out.img_size)
     if out.align_layers is not None:
         out.align_layers = [int(i) for i in out.align_layers]
-    device_type = _device_type()
-    bf16 = device_supports_bf16(device_type)
-    out.amp = resolve_amp(out.amp, device_type, bf16_supported=bf16)
-    _validate_precision(out, device_type, bf16)
-    _validate(out)
+    device = device_type()
+    bf16 = device_supports_bf16(device)
+    out.amp = resolve_amp(out.amp, device, bf16_supported=bf16)
+    validate_precision(out, device, bf16)
+    validate_args(out)
     return out
-
-
-def _check_resume_flags(args: argparse.Namespace, saved: Mapping[str, Any]) -> None:
-    """Refuse, with --resume, flags that would silently not apply (the architecture, --weights)."""
-    if args.weights is not None:
-        raise ValueError(
-            f"--weights {args.weights} with --resume: the student's weights come from {args.resume}; "
-            "to start a new run from an encoder checkpoint, leave out --resume"
-        )
-    for key in ARCHITECTURE:
-        given = getattr(args, key, None)
-        if given is None or key not in saved:
-            continue
-        normalized = plain_value(tuple(given) if isinstance(given, list) else given)
-        if normalized != saved[key]:
-            raise ValueError(
-                f"--{key.replace('_', '-')} {normalized} with --resume: {args.resume} was trained with "
-                f"{saved[key]}; the architecture of a resumed run cannot change (start a new run instead)"
-            )
-
-
-def _device_type() -> str:
-    """The device type this process will train on, as rgbhs.runtime.init_runtime picks it."""
-    import torch
-
-    return "cuda" if torch.cuda.is_available() else "cpu"
-
-
-def _validate_precision(a: argparse.Namespace, device_type: str, bf16_supported: bool) -> None:
-    """--amp / --teacher-dtype that this device or this run cannot honour."""
-    if not bf16_supported:
-        if a.amp == "bf16":
-            raise ValueError(
-                f"--amp bf16: this {device_type} device has no bfloat16 support (torch.cuda.is_bf16_supported() is "
-                "False); use --amp fp16 (autocast with a GradScaler) or --amp off"
-            )
-        if a.teacher_dtype == "bfloat16":
-            raise ValueError(
-                f"--teacher-dtype bfloat16: this {device_type} device has no bfloat16 support; use --teacher-dtype "
-                "float16 or float32"
-            )
-    if a.no_distill and a.teacher_dtype != "float32" and "teacher_dtype" in a.explicit:
-        raise ValueError(f"--teacher-dtype {a.teacher_dtype} with --no-distill: there is no teacher to run")
-
-
-def _preset_for(backbone: str) -> str:
-    name = backbone.lower()
-    if "large" in name or "vitl" in name:
-        return "vit_l"
-    if "small" in name or "vits" in name:
-        return "vit_s"
-    return "vit_b"
-
-
-def _validate(a: argparse.Namespace) -> None:
-    def need(ok: bool, message: str) -> None:
-        if not ok:
-            raise ValueError(message)
-
-    h, w = a.img_size
-    need(h > 0 and w > 0 and h % 16 == 0 and w % 16 == 0, f"--img-size must be positive multiples of 16, got {h} {w}")
-    for name in ("epochs", "batch_size", "max_steps", "log_every"):
-        need(getattr(a, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(a, name)}")
-    need(a.workers >= 0, f"--workers must be >= 0, got {a.workers}")
-    need(a.num_vis >= 0, f"--num-vis must be >= 0, got {a.num_vis}")
-    need(a.lr > 0 and math.isfinite(a.lr), f"--lr must be a positive number, got {a.lr}")
-    need(
-        a.weight_decay >= 0 and math.isfinite(a.weight_decay),
-        f"--weight-decay must be a finite number >= 0, got {a.weight_decay}",
-    )
-    for name in ("lambda_map", "lambda_cos", "lambda_kl"):
-        value = getattr(a, name)
-        need(value >= 0 and math.isfinite(value), f"--{name.replace('_', '-')} must be >= 0, got {value}")
-    need(
-        a.temperature >= MIN_TEMPERATURE and math.isfinite(a.temperature),
-        f"--temperature must be a finite number >= {MIN_TEMPERATURE} (smaller ones overflow the KL logits "
-        f"features / T: NaN at the first step), got {a.temperature}",
-    )
-    need(a.max_disp >= 32 and a.max_disp % 32 == 0, f"--max-disp must be a positive multiple of 32, got {a.max_disp}")
-    for name in ("encoder_kwargs", "teacher_kwargs"):
-        value = getattr(a, name)
-        need(
-            value is None or isinstance(value, dict), f"--{name.replace('_', '-')} must be a JSON object, got {value!r}"
-        )
-    if not a.no_distill:
-        need(
-            not (a.no_map and a.no_latent),
-            "--no-map together with --no-latent leaves no alignment term: use --no-distill for the baseline",
-        )
-        weights = tuple(alignment_lambdas(a).values())
-        need(
-            any(w > 0 for w in weights),
-            f"--lambda-map {weights[0]}, --lambda-cos {weights[1]} and --lambda-kl {weights[2]} leave no alignment "
-            "term (the teacher would run for nothing): use --no-distill for the baseline",
-        )
-    need(
-        0.0 < a.labelled_fraction <= 1.0,
-        f"--labelled-fraction must be in (0, 1] (1/16, 0.25...), got {a.labelled_fraction}",
-    )
-    need(
-        a.labelled_frames is None or a.labelled_fraction == 1.0,
-        f"--labelled-frames and --labelled-fraction {a.labelled_fraction:g} exclude each other: give one",
-    )
-    if a.labelled_frames is not None and not Path(a.labelled_frames).is_file():
-        raise FileNotFoundError(f"--labelled-frames: no such file: {a.labelled_frames}")
-    if a.eval_only:
-        need(a.checkpoint is not None, "--eval-only needs --checkpoint PATH (student.pt, best.pt or last.pt)")
-        need(a.resume is None, "--eval-only and --resume exclude each other")
-    elif a.checkpoint is not None and not a.profile:
-        raise ValueError("--checkpoint is read by --eval-only or --profile; to continue training use --resume")
-    for flag, path in (("--weights", a.weights), ("--teacher-weights", a.teacher_weights)):
-        if path is not None and not Path(path).exists():  # a file, or a folder holding one (thermo_distill.weights)
-            raise FileNotFoundError(f"{flag}: no such file or folder: {path}")
-    for flag, path in (("--resume", a.resume), ("--checkpoint", a.checkpoint)):
-        if path is not None and not Path(path).is_file():
-            raise FileNotFoundError(f"{flag}: no such checkpoint file: {path}")
-    if not a.synthetic and not a.profile:
-        need(a.data_root is not None, "give --data-root PATH (an MS^2 root) or --synthetic")
-        if not Path(a.data_root).is_dir():
-            raise FileNotFoundError(f"--data-root: no such folder: {a.data_root}")
