@@ -828,6 +828,20 @@ def test_fp16_run_keeps_its_grad_scaler_and_old_checkpoints_still_load(mono_run:
         assert got[split] == pytest.approx(expected[split], rel=1e-6, abs=1e-9), split
 
 
+def test_eval_only_does_not_need_the_teacher_file_the_checkpoint_names(mono_run: dict, tmp_path: Path) -> None:
+    """A --synthetic checkpoint names its teacher by a path relative to where it was trained
+    (runs/synthetic_teacher/<key>/teacher.pt); --eval-only from another folder reads no teacher, so a teacher file
+    that is not there must not stop it (it did: "--teacher-weights: no such file or folder")."""
+    ckpt = torch.load(mono_run["out"] / "best.pt", map_location="cpu", weights_only=True)
+    ckpt["args"]["teacher_weights"] = "runs/synthetic_teacher/not_here/teacher.pt"
+    torch.save(ckpt, tmp_path / "moved.pt")
+    run(["--eval-only", "--checkpoint", str(tmp_path / "moved.pt"), "--data-root", str(mono_run["root"]),
+         "--output-dir", str(tmp_path / "eval"), "--num-vis", "0"])  # fmt: skip
+    assert (tmp_path / "eval" / "metrics_moved.json").is_file()
+    with pytest.raises(FileNotFoundError, match="--teacher-weights: no such file or folder"):  # training reads it
+        run(common(mono_run["root"], tmp_path / "train", "--teacher-weights", "not_here/teacher.pt"))
+
+
 def test_teacher_in_bf16_while_the_losses_stay_float32() -> None:
     """--teacher-dtype bfloat16 (HierarchicalSupervision(teacher_dtype=torch.bfloat16)): the teacher's blocks
     compute in bfloat16 (no autocast), the alignment losses are float32, finite and near those of the same teacher

@@ -127,7 +127,9 @@ def validate_args(a: argparse.Namespace) -> None:
     elif a.checkpoint is not None and not a.profile:
         raise ValueError("--checkpoint is read by --eval-only or --profile; to continue training use --resume")
     for flag, path in (("--weights", a.weights), ("--teacher-weights", a.teacher_weights)):
-        if path is not None and not Path(path).exists():  # a file, or a folder holding one (thermo_distill.weights)
+        # --eval-only evaluates the checkpoint's own student and reads neither file; the teacher's path it restores
+        # is relative to where the run was trained, so checking it would fail an evaluation from another folder.
+        if path is not None and not a.eval_only and not Path(path).exists():  # a file, or a folder holding one
             raise FileNotFoundError(f"{flag}: no such file or folder: {path}")
     for flag, path in (("--resume", a.resume), ("--checkpoint", a.checkpoint)):
         if path is not None and not Path(path).is_file():
