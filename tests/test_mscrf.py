@@ -194,6 +194,36 @@ def test_silog_is_finite_at_its_minimum_and_without_valid_pixels() -> None:
         silog_loss(torch.ones(1, 1, 4, 4), torch.ones(1, 1, 4, 5))
 
 
+def test_depth_losses_compile_to_one_graph_and_agree_with_eager() -> None:
+    """Under torch.compile the SILog and stereo losses are masked sums (no host read, no data-dependent shape), so
+    ``fullgraph=True`` traces them; values and gradients equal the eager indexed form's, and a batch without a valid
+    pixel still gives a graph-connected 0 (eager warns; a compiled graph cannot)."""
+    g = torch.Generator().manual_seed(11)
+    gt = torch.rand(2, 1, 8, 12, generator=g) * 70 + 0.5
+    gt[torch.rand(2, 1, 8, 12, generator=g) < 0.3] = 0.0
+    pred = (gt.clamp_min(1.0) * torch.exp(0.2 * torch.randn(2, 1, 8, 12, generator=g))).requires_grad_(True)
+    disp = gt * 3  # some above max_disp 192, the holes 0
+    preds = [(disp + torch.randn(2, 1, 8, 12, generator=g)).requires_grad_(True) for _ in range(3)]
+    preds.append((torch.rand(2, 1, 4, 6, generator=g) * 100).requires_grad_(True))  # half resolution
+    silog_compiled = torch.compile(silog_loss, fullgraph=True, backend="aot_eager")
+    stereo_compiled = torch.compile(stereo_loss, fullgraph=True, backend="aot_eager")
+    cases = {
+        "silog": (lambda: silog_loss(pred, gt), lambda: silog_compiled(pred, gt), [pred]),
+        "stereo": (lambda: stereo_loss(preds, disp), lambda: stereo_compiled(preds, disp), preds),
+    }
+    for name, (eager, compiled, inputs) in cases.items():
+        want = eager()
+        want_grads = torch.autograd.grad(want, inputs)
+        got = compiled()
+        got_grads = torch.autograd.grad(got, inputs)
+        torch.testing.assert_close(got, want, rtol=1e-6, atol=0, msg=name)
+        for a, b in zip(got_grads, want_grads, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7, msg=name)
+    empty = torch.zeros(2, 1, 8, 12)
+    for loss in (silog_compiled(pred, empty), stereo_compiled(preds, empty)):
+        assert loss.item() == 0.0 and loss.requires_grad
+
+
 # ----------------------------------------------------------------------------------------------------------------------
 # stereo geometry
 # ----------------------------------------------------------------------------------------------------------------------

@@ -762,6 +762,24 @@ def _tiny_batch(batch: int = 2, size: tuple[int, int] = (32, 64)) -> dict[str, t
     }
 
 
+def test_the_whole_training_step_traces_as_one_graph() -> None:
+    """Dynamo traces the RGB-HS step's forward (student with the hooks, teacher, alignment, SILog on depth with
+    lidar-like holes) as one graph without a break (SILog broke it three times on its valid pixels). Mono only, as
+    tracing costs ~15 s here: the stereo loss's own trace, and both losses' equality with eager, are in test_mscrf
+    (and benchmarks/bench_step.py checks the compiled steps' losses, stereo included)."""
+    torch.manual_seed(0)
+    args = _tiny_step_args()
+    student = build.build_student(args)
+    teacher = build.build_teacher(args, student.config)
+    hs = build.build_supervision(args, teacher, student)
+    batch = _tiny_batch()
+    batch["depth"][:, :, :8] = 0.0  # the valid pixels are data-dependent
+    torch._dynamo.reset()
+    explained = torch._dynamo.explain(build.TrainNet(student, hs, stereo=False).train())(batch)
+    hs.remove()
+    assert (explained.graph_count, explained.graph_break_count) == (1, 0), explained.break_reasons
+
+
 def test_a_bf16_training_step_gives_finite_float32_losses() -> None:
     """--amp bf16 on the CPU: the encoder's matmuls run in bfloat16, every loss is float32 and finite, the
     gradients reach the student and the projectors, and the losses stay near the float32 step's."""

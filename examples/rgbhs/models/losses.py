@@ -30,7 +30,8 @@ def silog_loss(
     ``d = log(pred) - log(gt)`` over the batch's valid pixels (``gt > min_depth``, and ``gt < max_depth`` when
     given), in float32 (under autocast too); ``pred`` is floored at ``eps`` before the log, and the square root
     of a rounding-negative variance is taken as 0. A batch without a valid pixel gives a graph-connected 0 and a
-    warning.
+    warning (under ``torch.compile``, where the loss is computed as masked sums so that the step stays one graph,
+    the 0 without the warning).
 
     Shape:
         pred, gt: (B, 1, H, W) or (B, H, W), the same shape -> scalar.
@@ -51,10 +52,18 @@ def silog_loss(
     valid = gt32 > min_depth
     if max_depth is not None:
         valid &= gt32 < max_depth
-    if not bool(valid.any()):
-        return _zero_loss(pred32, "silog_loss")
-    d = torch.log(pred32[valid].clamp_min(eps)) - torch.log(gt32[valid])
-    variance = (d.square().mean() - variance_focus * d.mean().square()).clamp_min(0.0)
+    if torch.compiler.is_compiling():
+        # The same equation as masked sums: no host read and no data-dependent shape, so a compiled training step
+        # stays one graph (eager keeps the indexed form below, whose rounding the printed results were made with).
+        d = torch.where(valid, torch.log(pred32.clamp_min(eps)) - torch.log(torch.where(valid, gt32, 1.0)), 0.0)
+        count = valid.sum().clamp_min(1)
+        mean, mean_square = d.sum() / count, d.square().sum() / count
+    else:
+        if not bool(valid.any()):
+            return _zero_loss(pred32, "silog_loss")
+        d = torch.log(pred32[valid].clamp_min(eps)) - torch.log(gt32[valid])
+        mean, mean_square = d.mean(), d.square().mean()
+    variance = (mean_square - variance_focus * mean.square()).clamp_min(0.0)
     # sqrt'(0) is infinite: where the variance is exactly 0 the prediction is optimal, so give no gradient.
     return 10.0 * torch.sqrt(torch.where(variance > 0, variance, torch.ones_like(variance))) * (variance > 0)
 
@@ -70,7 +79,7 @@ def stereo_loss(
 
     Each prediction of another size is resized bilinearly to the ground truth and multiplied by the width ratio.
     The smooth-L1 (beta 1) is averaged over all valid pixels of the batch, in float32. A batch without a valid
-    pixel gives a graph-connected 0 and a warning.
+    pixel gives a graph-connected 0 and a warning (under ``torch.compile``, masked sums: one graph, no warning).
 
     Args:
         disp_preds: one disparity per weight, coarse to fine (``out["disparities"]``), (B, 1, h, w) or (B, h, w).
@@ -87,8 +96,10 @@ def stereo_loss(
         raise ValueError(f"gt_disp must be (B, 1, H, W) or (B, H, W), got {getattr(gt_disp, 'shape', gt_disp)}")
     gt = (gt_disp if gt_disp.dim() == 4 else gt_disp.unsqueeze(1)).float()
     valid = (gt > 0) & (gt < max_disp)
-    if not bool(valid.any()):
+    compiling = torch.compiler.is_compiling()  # masked sums instead of indexing, as in silog_loss
+    if not compiling and not bool(valid.any()):
         return _zero_loss(torch.stack([p.float().sum() for p in disp_preds]), "stereo_loss")
+    count = valid.sum().clamp_min(1) if compiling else None
     total = gt.new_zeros(())
     for pred, weight in zip(disp_preds, weights, strict=True):
         pred = (pred if pred.dim() == 4 else pred.unsqueeze(1)).float()
@@ -97,7 +108,11 @@ def stereo_loss(
         if pred.shape[-2:] != gt.shape[-2:]:
             factor = gt.shape[-1] / pred.shape[-1]
             pred = F.interpolate(pred, size=gt.shape[-2:], mode="bilinear", align_corners=False) * factor
-        total = total + weight * F.smooth_l1_loss(pred[valid], gt[valid], beta=1.0)
+        if compiling:
+            per_pixel = F.smooth_l1_loss(pred, gt, reduction="none", beta=1.0)
+            total = total + weight * torch.where(valid, per_pixel, 0.0).sum() / count
+        else:
+            total = total + weight * F.smooth_l1_loss(pred[valid], gt[valid], beta=1.0)
     return total
 
 
