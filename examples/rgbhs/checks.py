@@ -34,13 +34,6 @@ def check_resume_flags(args: argparse.Namespace, saved: Mapping[str, Any]) -> No
             )
 
 
-def device_type() -> str:
-    """The device type this process will train on, as rgbhs.runtime.init_runtime picks it."""
-    import torch
-
-    return "cuda" if torch.cuda.is_available() else "cpu"
-
-
 def validate_precision(a: argparse.Namespace, device: str, bf16_supported: bool) -> None:
     """--amp / --teacher-dtype that this device or this run cannot honour."""
     if not bf16_supported:
@@ -56,16 +49,6 @@ def validate_precision(a: argparse.Namespace, device: str, bf16_supported: bool)
             )
     if a.no_distill and a.teacher_dtype != "float32" and "teacher_dtype" in a.explicit:
         raise ValueError(f"--teacher-dtype {a.teacher_dtype} with --no-distill: there is no teacher to run")
-
-
-def preset_for(backbone: str) -> str:
-    """The MSCRF preset of a timm backbone name when none is given: vit_l, vit_s, else vit_b."""
-    name = backbone.lower()
-    if "large" in name or "vitl" in name:
-        return "vit_l"
-    if "small" in name or "vits" in name:
-        return "vit_s"
-    return "vit_b"
 
 
 def validate_args(a: argparse.Namespace) -> None:

@@ -9,7 +9,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from rgbhs.checks import check_resume_flags, device_type, preset_for, validate_args, validate_precision
+from rgbhs.checks import check_resume_flags, validate_args, validate_precision
 from rgbhs.config import (
     PLAIN_DEFAULTS,
     REAL_DEFAULTS,
@@ -287,7 +287,7 @@ def resolve_args(args: argparse.Namespace, saved: Mapping[str, Any] | None = Non
             if getattr(out, key, None) is None and key in saved and saved[key] is not None:
                 value = saved[key]
                 if key == "amp":
-                    value = restored_amp(value, device_type())
+                    value = restored_amp(value, _device_type())
                 setattr(out, key, Path(value) if key == "teacher_weights" else value)
     for key, value in PLAIN_DEFAULTS.items():
         if getattr(out, key) is None:
@@ -303,13 +303,30 @@ def resolve_args(args: argparse.Namespace, saved: Mapping[str, Any] | None = Non
     if out.teacher_backbone is None:
         out.teacher_backbone = out.backbone
     if out.preset is None:
-        out.preset = preset_for(out.backbone)
+        out.preset = _preset_for(out.backbone)
     out.img_size = tuple(int(s) for s in out.img_size)
     if out.align_layers is not None:
         out.align_layers = [int(i) for i in out.align_layers]
-    device = device_type()
+    device = _device_type()
     bf16 = device_supports_bf16(device)
     out.amp = resolve_amp(out.amp, device, bf16_supported=bf16)
     validate_precision(out, device, bf16)
     validate_args(out)
     return out
+
+
+def _device_type() -> str:
+    """The device type this process will train on, as rgbhs.runtime.init_runtime picks it."""
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def _preset_for(backbone: str) -> str:
+    """The MSCRF preset of a timm backbone name when none is given: vit_l, vit_s, else vit_b."""
+    name = backbone.lower()
+    if "large" in name or "vitl" in name:
+        return "vit_l"
+    if "small" in name or "vits" in name:
+        return "vit_s"
+    return "vit_b"
