@@ -187,9 +187,9 @@ def _map_dot(a: Tensor, b: Tensor) -> Tensor:
     return (a * b).sum(dim=_MAP_DIMS, keepdim=True)
 
 
-def _exact_sum_and_difference(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """float64 maps ``(N, H, W)``: ``S``, ``D`` by the exact-difference form after power-of-two rescaling, and the
-    per-map ``a_x``, ``a_y``, ``1/|a_x x|``, ``1/|a_y y|`` (see :func:`_GramDifference`)."""
+def _float64_sum_and_difference(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """float64 maps ``(N, H, W)``: ``S = X + Y``, ``D = X - Y`` of the unit maps by the exact-difference form after
+    power-of-two rescaling, and ``1/|x|``, ``1/|y|`` ``(N, 1, 1)`` (see :class:`_GramDifference`)."""
     a_x, a_y = _pow2_scale(x, _MAP_DIMS), _pow2_scale(y, _MAP_DIMS)
     x, y = x * a_x, y * a_y
     norm_x = torch.linalg.vector_norm(x, dim=_MAP_DIMS, keepdim=True)
@@ -205,13 +205,6 @@ def _exact_sum_and_difference(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Ten
     # x = 0: D = -y/|y| = (x - y)/|y|;  y = 0: D = x/|x| = (x - y)/|x|;  both 0: D = 0.
     d = d.mul_(torch.where(inv_x > 0, inv_x, inv_y)).addcmul_(y, gap)
     s = torch.addcmul(d, y, 2 * inv_y)  # X + Y = D + 2Y
-    return s, d, a_x, a_y, inv_x, inv_y
-
-
-def _float64_sum_and_difference(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """float64 maps ``(N, H, W)``: ``S = X + Y``, ``D = X - Y`` of the unit maps and ``1/|x|``, ``1/|y|``
-    ``(N, 1, 1)``, by :func:`_exact_sum_and_difference`."""
-    s, d, a_x, a_y, inv_x, inv_y = _exact_sum_and_difference(x, y)
     return s, d, a_x * inv_x, a_y * inv_y
 
 
@@ -326,7 +319,7 @@ class _GramDifference(torch.autograd.Function):
     float64 maps keep the exact-difference form, with ``1/|x| - 1/|y| = -<x - y, x + y> / (|x| |y| (|x| + |y|))``,
     after scaling each map by a power of two (exact) that brings its max-abs near 1 (no over/underflow) and y by
     the power of two that brings its norm within a factor sqrt(2) of x's (what cancels is then at most ~0.4 of the
-    unit scale), and go through S and D in both cases (:func:`_exact_sum_and_difference`). Without
+    unit scale), and go through S and D in both cases (:func:`_float64_sum_and_difference`). Without
     normalization, S and D are formed in the inputs' dtype. NaN/Inf in a map make its value non-finite.
 
     The gradient is the closed form ``dL/dX = 4 X M``, ``dL/dY = -4 Y M``, projected for the normalization
