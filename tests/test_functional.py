@@ -10,6 +10,7 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 import thermo_distill as td
+from thermo_distill import _gram
 from thermo_distill import functional as F
 
 MODES = ("columns", "rows", "positions")
@@ -289,7 +290,7 @@ def test_correlation_in_chunks_equals_one_pass(mode, shape, monkeypatch):
     s, t = s.requires_grad_(True), (100 * t).requires_grad_(True)
     one_pass = F.correlation_loss(s, t, mode=mode, reduction="none")
     grads = torch.autograd.grad(one_pass.sum(), (s, t))
-    monkeypatch.setattr(F, "_CHUNK_ELEMENTS", 4 * shape[-2] * shape[-1])  # 15 maps in chunks of 4
+    monkeypatch.setattr(_gram, "_CHUNK_ELEMENTS", 4 * shape[-2] * shape[-1])  # 15 maps in chunks of 4
     chunked = F.correlation_loss(s, t, mode=mode, reduction="none")
     torch.testing.assert_close(chunked, one_pass, rtol=1e-6, atol=0)
     for got, want in zip(torch.autograd.grad(chunked.sum(), (s, t)), grads, strict=True):
@@ -305,7 +306,7 @@ def test_correlation_op_count_does_not_grow_with_the_maps(mode, monkeypatch):
     small, large = perturbed_pair((1, 1, 16, 40), 0.1, seed=23), perturbed_pair((2, 512, 16, 40), 0.1, seed=23)
     loss = lambda a, b: F.correlation_loss(a, b, mode=mode)  # noqa: E731
     assert _ops_of_step(loss, *small) == _ops_of_step(loss, *large)
-    monkeypatch.setattr(F, "_CHUNK_ELEMENTS", 1 << 18)
+    monkeypatch.setattr(_gram, "_CHUNK_ELEMENTS", 1 << 18)
     assert _ops_of_step(loss, *large) > _ops_of_step(loss, *small) + 10
 
 

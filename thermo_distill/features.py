@@ -56,7 +56,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .functional import _is_compiling, tokens_to_map
+from ._runtime import is_compiling as _is_compiling
+from .functional import tokens_to_map
 
 __all__ = ["FeatureTap", "live_taps", "unwrap_model"]
 

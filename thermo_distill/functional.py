@@ -11,16 +11,33 @@ and black images give finite values and finite gradients.
 
 from __future__ import annotations
 
-import math
-import numbers
 from collections.abc import Sequence
-from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
 from einops import rearrange
-from numpy import bool_ as np_bool
 from torch import Tensor
+
+# The option sets and bounds the functions accept, public here (MIN_TEMPERATURE, CORRELATION_MODES...).
+from ._checks import CONTRAST_NORMS as CONTRAST_NORMS
+from ._checks import CORRELATION_MODES as CORRELATION_MODES
+from ._checks import MIN_TEMPERATURE as MIN_TEMPERATURE
+from ._checks import POOLS as POOLS
+from ._checks import REDUCTIONS as REDUCTIONS
+from ._checks import VERIFICATIONS as VERIFICATIONS
+from ._checks import (
+    check_bool,
+    check_choice,
+    check_float,
+    check_loss_options,
+    check_max_value,
+    check_pair,
+    check_temperature,
+    check_weight,
+    is_int,
+)
+from ._gram import GramDifference
+from ._numerics import compute_dtype, full_precision, pow2_scale, reduce, safe_divide, safe_norm
 
 __all__ = [
     "SupervisionOutput",
@@ -33,420 +50,18 @@ __all__ = [
     "hierarchical_loss",
 ]
 
-CORRELATION_MODES = ("columns", "rows", "positions")
-POOLS = ("max", "avg")
-REDUCTIONS = ("none", "mean", "sum")
-CONTRAST_NORMS = ("max", "batch", "none")
-VERIFICATIONS = ("weight", "scale_student", "scale_teacher", None)
-
 # Luminance weights of ITU-R BT.709 (paper Eq. 8).
 _LUMA = (0.2126, 0.7152, 0.0722)
 # Largest population standard deviation of values in [0, 1] (half the pixels 0, half 1): C_CT / 0.5 lies in [0, 1].
 _MAX_STD_UNIT_INTERVAL = 0.5
-# Smallest accepted KL temperature: below it ``features / T`` overflows float32 for ordinary feature values.
-MIN_TEMPERATURE = 1e-4
 # luminance_confidence: an integer image (uint8, 16-bit counts) cannot be in [0, 1]; a white level below this for an
 # integer dtype is a configuration error (judged from the dtype, never from the values).
 _MIN_INTEGER_WHITE = 2.0
 
 
 # ----------------------------------------------------------------------------------------------------
-# validation and numerics helpers
+# map-level alignment: correlation (Gram) loss, Eq. 2 (the engine: _gram.py)
 # ----------------------------------------------------------------------------------------------------
-def _is_compiling() -> bool:
-    compiler = getattr(torch, "compiler", None)
-    if compiler is not None and hasattr(compiler, "is_compiling"):
-        return bool(compiler.is_compiling())
-    return bool(torch._dynamo.is_compiling())  # torch < 2.3
-
-
-def _check_choice(value: object, choices: Sequence[object], name: str) -> None:
-    if value not in choices:
-        raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}")
-
-
-def _check_float(x: object, name: str) -> None:
-    if not isinstance(x, Tensor):
-        raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
-    if not x.is_floating_point():
-        raise ValueError(f"{name} must have a floating point dtype, got {x.dtype}")
-
-
-def _check_pair(student: Tensor, teacher: Tensor, *, min_ndim: int, max_ndim: int | None, layout: str) -> None:
-    _check_float(student, "student")
-    _check_float(teacher, "teacher")
-    for name, x in (("student", student), ("teacher", teacher)):
-        if x.ndim < min_ndim or (max_ndim is not None and x.ndim > max_ndim):
-            raise ValueError(f"{name} must have shape {layout}, got {x.ndim}-D shape {tuple(x.shape)}")
-        if x.numel() == 0:  # B = 0 would give a NaN mean, H = 0 a correlation of 0 and no pooled value
-            raise ValueError(f"{name} must be non-empty, shape {layout} with every size >= 1, got {tuple(x.shape)}")
-    if student.shape != teacher.shape:
-        raise ValueError(
-            f"student and teacher must have the same shape {layout}, got student {tuple(student.shape)} "
-            f"and teacher {tuple(teacher.shape)}"
-        )
-
-
-def _check_bool(value: object, name: str) -> None:
-    if not isinstance(value, bool):  # a string such as "no" is truthy: refuse instead of guessing
-        raise ValueError(f"{name} must be True or False, got {value!r}")
-
-
-def _check_weight(weight: Tensor | None, batch: int) -> None:
-    if weight is None:
-        return
-    _check_float(weight, "weight")
-    if weight.shape != (batch,):
-        raise ValueError(f"weight must have shape (B,) = ({batch},), got {tuple(weight.shape)}")
-
-
-def _compute_dtype(*tensors: Tensor) -> torch.dtype:
-    return torch.float64 if any(t.dtype == torch.float64 for t in tensors) else torch.float32
-
-
-@contextmanager
-def _full_precision(x: Tensor):
-    """Disable autocast for ``x``'s device so matmuls and reductions below really run in float32/64 (a device
-    without autocast, e.g. ``meta`` for shape inference, has nothing to disable)."""
-    available = getattr(torch.amp, "is_autocast_available", None)
-    if available is not None and not available(x.device.type):
-        yield
-        return
-    with torch.autocast(device_type=x.device.type, enabled=False):
-        yield
-
-
-def _has_data(x: Tensor) -> bool:
-    """Whether data-dependent checks can run: not while compiling, not on a meta tensor."""
-    return not _is_compiling() and x.device.type != "meta"
-
-
-def _reduce(per_sample: Tensor, reduction: str, weight: Tensor | None) -> Tensor:
-    if weight is not None:
-        per_sample = per_sample * weight.to(per_sample.dtype)
-    if reduction == "none":
-        return per_sample
-    if reduction == "sum":
-        return per_sample.sum()
-    return per_sample.mean()
-
-
-def _pow2_scale(x: Tensor, dims: tuple[int, ...]) -> Tensor:
-    """The power of two ``2^-e`` (kept dims) that brings ``max|x|`` over ``dims`` into [0.5, 1); 1 for a zero or
-    non-finite ``x`` (so NaN/Inf stay). Multiplying by it is exact, and after it squares can neither overflow nor
-    underflow: the scale-invariant losses stay scale invariant over the whole float range."""
-    x = x.detach()
-    amax = torch.maximum(x.amax(dim=dims, keepdim=True), -x.amin(dim=dims, keepdim=True)).to(torch.float64)
-    ok = (amax > 0) & torch.isfinite(amax)
-    # subnormals go below the smallest normal exponent: clamp so that 2^-e itself is finite in x's dtype
-    bound = 1000 if x.dtype == torch.float64 else 126
-    exponent = (torch.floor(torch.log2(torch.where(ok, amax, 1.0))) + 1).clamp(-bound, bound)
-    return torch.where(ok, torch.exp2(-exponent), 1.0).to(x.dtype)
-
-
-def _safe_norm(x: Tensor, dims: tuple[int, ...]) -> Tensor:
-    """Euclidean norm over ``dims`` (kept), exactly 0 for a zero input and with a zero (not NaN) gradient there;
-    NaN for a NaN input. Rescale ``x`` by :func:`_pow2_scale` first where the squares could over/underflow."""
-    squared = x.square().sum(dim=dims, keepdim=True)
-    nonzero = squared != 0
-    return torch.where(nonzero, torch.where(nonzero, squared, 1.0).sqrt(), 0.0)
-
-
-def _safe_divide(num: Tensor, den: Tensor) -> Tensor:
-    """``num / den`` where ``den`` != 0, else 0 (the normalized version of a zero map is the zero map); a NaN
-    ``den`` gives NaN."""
-    nonzero = den != 0
-    return torch.where(nonzero, num / torch.where(nonzero, den, 1.0), 0.0)
-
-
-# ----------------------------------------------------------------------------------------------------
-# map-level alignment: correlation (Gram) loss, Eq. 2
-# ----------------------------------------------------------------------------------------------------
-_MAP_DIMS = (-2, -1)
-# float32 maps are normalized in float64 in one pass up to this many elements a call (the float64 work holds about
-# 20 bytes an element at once: 160 MiB here); larger inputs go in chunks of it. The paper's ViT-B layer at batch 6,
-# (6, 768, 16, 40), has 2.9M elements: one pass, no Python loop.
-_CHUNK_ELEMENTS = 1 << 23
-
-
-def _inverse(norm: Tensor) -> Tensor:
-    """``1 / norm`` where ``norm > 0``, else 0 (the normalized version of a zero map is the zero map)."""
-    positive = norm > 0
-    return torch.where(positive, 1.0 / torch.where(positive, norm, 1.0), 0.0)
-
-
-def _inverse_norm(x: Tensor) -> Tensor:
-    """``1/|x|`` over the last two dims (kept), computed in place on the norm: 0 for a zero map (whose unit map is
-    the zero map), 0 for an infinite one (its unit map is then NaN where x is infinite), NaN for a NaN map."""
-    inverse = torch.linalg.vector_norm(x, dim=_MAP_DIMS, keepdim=True).reciprocal_()
-    return inverse.nan_to_num_(nan=math.nan, posinf=0.0)
-
-
-def _map_dot(a: Tensor, b: Tensor) -> Tensor:
-    """``<a, b>`` over the last two dims, ``(..., H, W)`` -> ``(..., 1, 1)``."""
-    return (a * b).sum(dim=_MAP_DIMS, keepdim=True)
-
-
-def _float64_sum_and_difference(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """float64 maps ``(N, H, W)``: ``S = X + Y``, ``D = X - Y`` of the unit maps by the exact-difference form after
-    power-of-two rescaling, and ``1/|x|``, ``1/|y|`` ``(N, 1, 1)`` (see :class:`_GramDifference`)."""
-    a_x, a_y = _pow2_scale(x, _MAP_DIMS), _pow2_scale(y, _MAP_DIMS)
-    x, y = x * a_x, y * a_y
-    norm_x = torch.linalg.vector_norm(x, dim=_MAP_DIMS, keepdim=True)
-    norm_y = torch.linalg.vector_norm(y, dim=_MAP_DIMS, keepdim=True)
-    both = (norm_x > 0) & (norm_y > 0) & torch.isfinite(norm_x) & torch.isfinite(norm_y)
-    align = torch.exp2(torch.where(both, torch.round(torch.log2(torch.where(both, norm_x / norm_y, 1.0))), 0.0))
-    y.mul_(align)
-    a_y, norm_y = a_y * align, norm_y * align
-    inv_x, inv_y = _inverse(norm_x), _inverse(norm_y)
-    d = x - y
-    gap_num = -(_map_dot(d, x) + _map_dot(d, y))
-    gap = torch.where(both, gap_num * inv_x * inv_y / torch.where(both, norm_x + norm_y, 1.0), 0.0)
-    # x = 0: D = -y/|y| = (x - y)/|y|;  y = 0: D = x/|x| = (x - y)/|x|;  both 0: D = 0.
-    d = d.mul_(torch.where(inv_x > 0, inv_x, inv_y)).addcmul_(y, gap)
-    s = torch.addcmul(d, y, 2 * inv_y)  # X + Y = D + 2Y
-    return s, d, a_x * inv_x, a_y * inv_y
-
-
-def _float32_sum_and_difference(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """float32 maps ``(N, H, W)``: ``S = X + Y``, ``D = X - Y`` of the unit maps, formed in float64 and rounded
-    once to float32, and ``1/|x|``, ``1/|y|`` ``(N, 1, 1)`` float64. Holds two float64 maps and the float32 S
-    at once (20 bytes an element)."""
-    x64, y64 = x.to(torch.float64), y.to(torch.float64)
-    inv_x, inv_y = _inverse_norm(x64), _inverse_norm(y64)
-    y64.mul_(inv_y)
-    # unit maps scaled before adding (not by addcmul, which may fuse the product and the sum): equal maps give
-    # D = 2X - 2Y = 0 exactly
-    s = x64.mul_(inv_x).add_(y64).to(torch.float32)  # S = X + Y
-    x64.sub_(y64, alpha=2)  # S - 2Y = D: float64 keeps the digits that cancel
-    del y64
-    return s, x64.to(torch.float32), inv_x, inv_y
-
-
-def _float32_unit_gram(x: Tensor, mode: str) -> tuple[Tensor, Tensor]:
-    """float32 maps ``(N, H, W)``: the ``K x K`` Gram ``X_m^T X_m`` of the unit map in float64 and ``1/|x|``
-    ``(N, 1, 1)`` float64 (one float64 map at a time)."""
-    x64 = x.to(torch.float64)
-    inverse = _inverse_norm(x64)
-    x_m = _as_matrices(x64, mode)
-    gram = torch.bmm(x_m.transpose(-2, -1), x_m)
-    return gram.mul_(inverse.square()), inverse
-
-
-def _float32_gram_difference(x: Tensor, y: Tensor, mode: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """float32 maps ``(N, H, W)`` whose Gram is no larger than the map (``K <= R``): ``M = X^T X - Y^T Y`` from
-    the two float64 Gram matrices (what cancels is 1e-16 of the unit scale: at a relative difference of 1e-4
-    between the maps M keeps ~12 digits), ``<X^T X, M>`` and ``1/|x|``, ``1/|y|``."""
-    gram_x, inv_x = _float32_unit_gram(x, mode)
-    gram_y, inv_y = _float32_unit_gram(y, mode)
-    m = gram_x - gram_y
-    return m, _map_dot(gram_x, m), inv_x, inv_y
-
-
-def _in_chunks(fn, x: Tensor, y: Tensor, *args: object) -> tuple[Tensor, ...]:
-    """``fn(x, y, *args)`` for maps ``(N, H, W)``, in one call up to ``_CHUNK_ELEMENTS`` elements, else on chunks
-    of maps whose results are copied into outputs allocated once (concatenated along the first dim)."""
-    n, per_map = x.shape[0], x.shape[-2] * x.shape[-1]
-    step = max(1, _CHUNK_ELEMENTS // per_map)
-    if n <= step:
-        return fn(x, y, *args)
-    outputs: list[Tensor] = []
-    for i in range(0, n, step):
-        part = fn(x[i : i + step], y[i : i + step], *args)
-        if not outputs:
-            outputs = [p.new_empty((n, *p.shape[1:])) for p in part]
-        for out, p in zip(outputs, part, strict=True):
-            out[i : i + step].copy_(p)
-    return tuple(outputs)
-
-
-def _as_matrices(t: Tensor, mode: str) -> Tensor:
-    """The ``R x K`` matrices whose ``K x K`` Gram the mode compares: columns (H, W), rows (W, H), positions (1, HW)."""
-    if mode == "rows":
-        return t.transpose(-2, -1)
-    if mode == "positions":
-        return t.flatten(-2).unsqueeze(-2)
-    return t
-
-
-def _two_products(a: Tensor, u: Tensor, b: Tensor, v: Tensor, transposed: bool) -> Tensor:
-    """``a @ u + b @ v`` for ``(N, R, R)`` ``a``, ``b`` and ``(N, R, K)`` ``u``, ``v`` without a map-sized
-    temporary for the sum; ``transposed``: ``u``, ``v`` are given as ``(N, K, R)`` and the result is transposed
-    back, ``u @ a^T + v @ b^T`` (the layout of the input maps in ``rows`` mode: no copy to match it)."""
-    if transposed:
-        return torch.bmm(u, a.transpose(-2, -1)).baddbmm_(v, b.transpose(-2, -1))
-    return torch.bmm(a, u).baddbmm_(b, v)
-
-
-def _gram_difference_autograd(x: Tensor, y: Tensor, mode: str, normalize: bool) -> Tensor:
-    """``||X^T X - Y^T Y||_F^2`` per map in plain differentiable float64 ops (the S/D form, no matrix larger than
-    ``min(R, K)^2``): what :class:`_GramDifference` differentiates through when a second derivative is asked for."""
-    x, y = x.to(torch.float64), y.to(torch.float64)
-    if normalize:
-        x = x * _pow2_scale(x, _MAP_DIMS)  # a locally constant exact factor: no gradient lost
-        y = y * _pow2_scale(y, _MAP_DIMS)
-        x = _safe_divide(x, _safe_norm(x, _MAP_DIMS))
-        y = _safe_divide(y, _safe_norm(y, _MAP_DIMS))
-    s_m, d_m = _as_matrices(x + y, mode), _as_matrices(x - y, mode)
-    if s_m.shape[-1] <= s_m.shape[-2]:
-        a = torch.matmul(s_m.transpose(-2, -1), d_m)
-        return ((a + a.transpose(-2, -1)) / 2).square().sum(dim=(-2, -1))
-    p = torch.matmul(s_m, s_m.transpose(-2, -1))
-    e = torch.matmul(d_m, d_m.transpose(-2, -1))
-    q = torch.matmul(d_m, s_m.transpose(-2, -1))
-    return ((p * e).sum(dim=(-2, -1)) + (q * q.transpose(-2, -1)).sum(dim=(-2, -1))) / 2
-
-
-class _GramDifference(torch.autograd.Function):
-    """Per map ``||X^T X - Y^T Y||_F^2``, maps ``(N, H, W)`` -> ``(N,)``; X are the ``R x K`` matrices of ``mode``
-    (:func:`_as_matrices`) and the Gram matrices ``K x K``; with ``normalize``, X and Y are the unit maps
-    ``x/|x|``, ``y/|y|`` (a zero map's is zero).
-
-    Precision. Forming the unit maps in float32 and subtracting loses the digits that matter when the maps nearly
-    agree: each unit map carries the rounding of its norm, coherent over the map and of the order of the difference
-    itself at a relative difference of 1e-4; at a scale gap (teacher = 100 x student) the exact-difference form
-    ``D = (x - y)/|x| + y (1/|x| - 1/|y|)`` cancels too. So float32 maps are normalized in float64 (float32 values
-    squared in float64 neither overflow nor underflow, whatever the scale ratio of the two maps), in one pass
-    (in chunks only above ``_CHUNK_ELEMENTS``), by one of two forms:
-
-    - ``K <= R`` (the Gram no larger than the map): ``M = X^T X - Y^T Y`` from the two float64 Gram matrices, one
-      float64 map at a time (:func:`_float32_gram_difference`); saved: the inputs and the small ``K x K`` M (float32);
-    - ``K > R``: ``S = X + Y`` and ``D = X - Y`` formed in float64 and rounded once to float32
-      (:func:`_float32_sum_and_difference`); no matrix larger than ``min(R, K)^2`` is formed:
-      ``||M||^2 = (<P, E> + <Q, Q^T>)/2`` with the ``R x R`` products ``P = S S^T``, ``E = D D^T``, ``Q = D S^T``
-      (``M = (S^T D + D^T S)/2``, every term proportional to D); saved: S, D and the ``R x R`` products.
-
-    float64 maps keep the exact-difference form, with ``1/|x| - 1/|y| = -<x - y, x + y> / (|x| |y| (|x| + |y|))``,
-    after scaling each map by a power of two (exact) that brings its max-abs near 1 (no over/underflow) and y by
-    the power of two that brings its norm within a factor sqrt(2) of x's (what cancels is then at most ~0.4 of the
-    unit scale), and go through S and D in both cases (:func:`_float64_sum_and_difference`). Without
-    normalization, S and D are formed in the inputs' dtype. NaN/Inf in a map make its value non-finite.
-
-    The gradient is the closed form ``dL/dX = 4 X M``, ``dL/dY = -4 Y M``, projected for the normalization
-    (``g_x = (g_X - X <X, g_X>)/|x|`` with ``<X, X M> = c_x = <X^T X, M>`` and ``c_y = c_x - L``):
-
-    - ``K <= R``: ``g_x = (x_m C) / |x|`` with ``C = 4 g (M - c_x I) / |x|`` (of the order of ``1/|x|``, so that
-      neither factor over/underflows whatever the scale of x), and ``g_y`` alike with ``-M + c_y I``;
-    - ``K > R``: ``4 X M = (P + Q) D + (Q^T + E) S``, ``4 Y M = (P - Q) D + (Q^T - E) S``, ``c_x = <P + Q^T, Q + E>/4``.
-
-    Double backward (``create_graph=True``, e.g. a gradient penalty) differentiates the plain-op form
-    :func:`_gram_difference_autograd` of the same value instead of the closed form, from the saved inputs.
-    """
-
-    @staticmethod
-    def forward(ctx, x: Tensor, y: Tensor, mode: str, normalize: bool) -> Tensor:
-        rows, cols = (x.shape[-2], x.shape[-1]) if mode == "columns" else (x.shape[-1], x.shape[-2])
-        if mode == "positions":
-            rows, cols = 1, x.shape[-2] * x.shape[-1]
-        ctx.mode, ctx.normalize, ctx.small_gram, ctx.input_shape = mode, normalize, cols <= rows, x.shape
-        float32_units = normalize and x.dtype != torch.float64  # unit maps formed in float64
-        if ctx.small_gram and float32_units:
-            m, c_x, inv_x, inv_y = _in_chunks(_float32_gram_difference, x, y, mode)
-            value = m.square().sum(dim=_MAP_DIMS)
-            # M in float32 for the backward (what the float32 S/D form saved; ~1e-7 of the gradient)
-            ctx.save_for_backward(x, y, m.to(x.dtype), inv_x, inv_y, c_x, c_x - value[..., None, None])
-            return value.to(x.dtype)
-        if float32_units:
-            s, d, inv_x, inv_y = _in_chunks(_float32_sum_and_difference, x, y)
-        elif normalize:
-            s, d, inv_x, inv_y = _float64_sum_and_difference(x, y)
-        else:
-            s, d, inv_x, inv_y = x + y, x - y, None, None
-        s_m, d_m = _as_matrices(s, mode), _as_matrices(d, mode)
-        if ctx.small_gram:
-            a = torch.bmm(s_m.transpose(-2, -1), d_m)  # (K, K)
-            m = (a + a.transpose(-2, -1)) / 2
-            value = m.square().sum(dim=_MAP_DIMS)
-            c_x = c_y = None
-            if normalize:  # float64 maps: <X^T X, M> with the unit map X = (S + D)/2
-                unit = (s_m + d_m) / 2
-                c_x = _map_dot(torch.bmm(unit.transpose(-2, -1), unit), m)
-                c_y = c_x - value[..., None, None]
-            ctx.save_for_backward(x, y, m, inv_x, inv_y, c_x, c_y)
-            return value
-        s_t = s_m.transpose(-2, -1)
-        p, e, q = torch.bmm(s_m, s_t), torch.bmm(d_m, d_m.transpose(-2, -1)), torch.bmm(d_m, s_t)  # (R, R)
-        # <P, E> + <Q, Q^T> = 2L
-        twice_value = torch.addcmul(p * e, q, q.transpose(-2, -1)).sum(dim=_MAP_DIMS, keepdim=True)
-        if mode == "rows":  # S, D kept in the maps' layout: the backward multiplies them from the other side
-            s_m, d_m = s, d
-        ctx.save_for_backward(x, y, s_m, d_m, p, e, q, inv_x, inv_y, twice_value)
-        return twice_value.view(-1) / 2
-
-    @staticmethod
-    def backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None, None, None]:
-        # a backward called inside an autocast region runs in it (CPU: on the caller's thread): without this, bmm
-        # would go to bf16/fp16 and the in-place baddbmm_ on its result would refuse the float32 operands
-        with _full_precision(grad):
-            if torch.is_grad_enabled():
-                return _GramDifference._differentiable_backward(ctx, grad)
-            return _GramDifference._closed_form_backward(ctx, grad)
-
-    @staticmethod
-    def _closed_form_backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None, None, None]:
-        mode, need_x, need_y = ctx.mode, ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        g = grad.view(-1, 1, 1)
-        g_x = g_y = None
-        transposed = mode == "rows"  # the maps are the transposed matrices: multiply from the other side, no copies
-        if ctx.small_gram:
-            x, y, m, inv_x, inv_y, c_x, c_y = ctx.saved_tensors
-
-            def times(t: Tensor, coef: Tensor) -> Tensor:  # t_m @ coef in t's layout (coef is symmetric)
-                return torch.bmm(coef, t) if transposed else torch.bmm(_as_matrices(t, mode), coef)
-
-            if inv_x is None:  # as printed: 4 g x_m M, -4 g y_m M
-                g_m = (4 * g) * m
-                g_x = times(x, g_m) if need_x else None
-                g_y = times(y, g_m.neg_()) if need_y else None
-            else:
-                # x_m (4 g / |x|^2)(M - c_x I) = (x_m C) / |x| with C = 4 g (M - c_x I) / |x| ~ 1/|x|: neither C
-                # nor x_m C over/underflows whatever the scale of x
-                eye = torch.eye(m.shape[-1], dtype=m.dtype, device=m.device)
-                if need_x:
-                    coef = ((4 * g) * inv_x) * (m - c_x * eye)
-                    g_x = times(x, coef.to(x.dtype)).mul_(inv_x.to(x.dtype))
-                if need_y:
-                    coef = ((-4 * g) * inv_y) * (m - c_y * eye)
-                    g_y = times(y, coef.to(y.dtype)).mul_(inv_y.to(y.dtype))
-        else:
-            _, _, s, d, p, e, q, inv_x, inv_y, twice_value = ctx.saved_tensors
-            qt = q.transpose(-2, -1)
-            # <P + Q^T, Q + E> = <P + E, Q> + <P, E> + <Q^T, Q> = <P + E, Q> + 2L (E is symmetric): c_x = that / 4,
-            # c_y = c_x - L; the diagonal shifts below are -2 c_x and 2 c_y
-            base = None if inv_x is None else _map_dot(p + e, q)
-            if need_x:
-                # scale * ((P + Q - 2 c_x I) D + (Q^T + E - 2 c_x I) S), scale = g / |x| (float64, then float32)
-                a, b = p + q, qt + e
-                if base is not None:
-                    shift = (base + twice_value).mul_(-0.5)[..., 0]
-                    a.diagonal(dim1=-2, dim2=-1).add_(shift)
-                    b.diagonal(dim1=-2, dim2=-1).add_(shift)
-                scale = g if inv_x is None else (g * inv_x).to(s.dtype)
-                g_x = _two_products(a.mul_(scale), d, b.mul_(scale), s, transposed)
-            if need_y:
-                # -scale * ((P - Q + 2 c_y I) D + (Q^T - E - 2 c_y I) S)
-                a, b = p - q, qt - e
-                if base is not None:
-                    shift = (base - twice_value).mul_(0.5)[..., 0]
-                    a.diagonal(dim1=-2, dim2=-1).add_(shift)
-                    b.diagonal(dim1=-2, dim2=-1).sub_(shift)
-                scale = -g if inv_y is None else (-g * inv_y).to(s.dtype)
-                g_y = _two_products(a.mul_(scale), d, b.mul_(scale), s, transposed)
-        if mode == "positions":
-            g_x = None if g_x is None else g_x.reshape(ctx.input_shape)
-            g_y = None if g_y is None else g_y.reshape(ctx.input_shape)
-        return g_x, g_y, None, None
-
-    @staticmethod
-    def _differentiable_backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None, None, None]:
-        x, y = ctx.saved_tensors[:2]
-        need = [t for t, n in zip((x, y), ctx.needs_input_grad[:2], strict=True) if n]
-        value = _gram_difference_autograd(x, y, ctx.mode, ctx.normalize)
-        grads = iter(torch.autograd.grad(value, need, grad.to(value.dtype), create_graph=True, allow_unused=True))
-        out = [next(grads).to(t.dtype) if n else None for t, n in zip((x, y), ctx.needs_input_grad[:2], strict=True)]
-        return out[0], out[1], None, None
-
-
 def correlation_loss(
     student: Tensor,
     teacher: Tensor,
@@ -493,17 +108,17 @@ def correlation_loss(
         >>> correlation_loss(s, s, reduction="none")
         tensor([0., 0.])
     """
-    _check_pair(student, teacher, min_ndim=4, max_ndim=4, layout="(B, C, H, W)")
-    _check_choice(mode, CORRELATION_MODES, "mode")
-    _check_bool(normalize, "normalize")
-    _check_choice(reduction, REDUCTIONS, "reduction")
-    _check_weight(weight, student.shape[0])
-    dtype = _compute_dtype(student, teacher)
+    check_pair(student, teacher, min_ndim=4, max_ndim=4, layout="(B, C, H, W)")
+    check_choice(mode, CORRELATION_MODES, "mode")
+    check_bool(normalize, "normalize")
+    check_choice(reduction, REDUCTIONS, "reduction")
+    check_weight(weight, student.shape[0])
+    dtype = compute_dtype(student, teacher)
     batch, channels, height, width = student.shape
-    with _full_precision(student):
+    with full_precision(student):
         maps = (student.to(dtype).reshape(-1, height, width), teacher.to(dtype).reshape(-1, height, width))
-        per_sample = _GramDifference.apply(*maps, mode, normalize).view(batch, channels).mean(dim=1)
-        return _reduce(per_sample, reduction, weight)
+        per_sample = GramDifference.apply(*maps, mode, normalize).view(batch, channels).mean(dim=1)
+        return reduce(per_sample, reduction, weight)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -520,7 +135,7 @@ def global_pool(x: Tensor, pool: str = "max") -> Tensor:
         >>> global_pool(torch.arange(8.0).view(1, 2, 2, 2))
         tensor([[3., 7.]])
     """
-    _check_choice(pool, POOLS, "pool")
+    check_choice(pool, POOLS, "pool")
     if x.ndim < 2:
         raise ValueError(f"x must have shape (B, C, *spatial), got {x.ndim}-D shape {tuple(x.shape)}")
     if x.ndim == 2:
@@ -532,7 +147,7 @@ def global_pool(x: Tensor, pool: str = "max") -> Tensor:
 
 
 def _pooled_pair(student: Tensor, teacher: Tensor, pool: str) -> tuple[Tensor, Tensor]:
-    dtype = _compute_dtype(student, teacher)
+    dtype = compute_dtype(student, teacher)
     return global_pool(student.to(dtype), pool), global_pool(teacher.to(dtype), pool)
 
 
@@ -566,31 +181,18 @@ def pooled_cosine_loss(
         >>> pooled_cosine_loss(s, 3.0 * s, reduction="none").abs().max() < 1e-6
         tensor(True)
     """
-    _check_pair(student, teacher, min_ndim=2, max_ndim=None, layout="(B, C, *spatial)")
-    _check_choice(pool, POOLS, "pool")
-    _check_choice(reduction, REDUCTIONS, "reduction")
-    _check_weight(weight, student.shape[0])
-    with _full_precision(student):
+    check_pair(student, teacher, min_ndim=2, max_ndim=None, layout="(B, C, *spatial)")
+    check_choice(pool, POOLS, "pool")
+    check_choice(reduction, REDUCTIONS, "reduction")
+    check_weight(weight, student.shape[0])
+    with full_precision(student):
         s, t = _pooled_pair(student, teacher, pool)
         dims = (-1,)
         # rescale by a power of two near the max-abs before squaring: the cosine of 1e-25- or 1e18-sized vectors
-        s, t = s * _pow2_scale(s, dims), t * _pow2_scale(t, dims)
-        cosine = (_safe_divide(s, _safe_norm(s, dims)) * _safe_divide(t, _safe_norm(t, dims))).sum(dim=-1)
+        s, t = s * pow2_scale(s, dims), t * pow2_scale(t, dims)
+        cosine = (safe_divide(s, safe_norm(s, dims)) * safe_divide(t, safe_norm(t, dims))).sum(dim=-1)
         # 1 - cos is in [0, 2]; rounding can give -1.2e-7 for parallel vectors (clamp keeps NaN)
-        return _reduce((1.0 - cosine).clamp(0.0, 2.0), reduction, weight)
-
-
-def _check_temperature(temperature: float) -> float:
-    """Validate T (Python or NumPy number) and return it as a float."""
-    if isinstance(temperature, bool) or not isinstance(temperature, numbers.Real):
-        raise ValueError(f"temperature must be a positive number, got {temperature!r}")
-    temperature = float(temperature)
-    if not (temperature >= MIN_TEMPERATURE and math.isfinite(temperature)):
-        raise ValueError(
-            f"temperature must be a positive finite number, got {temperature} (at least {MIN_TEMPERATURE}: "
-            "smaller ones overflow the logits features / T in float32)"
-        )
-    return temperature
+        return reduce((1.0 - cosine).clamp(0.0, 2.0), reduction, weight)
 
 
 def temperature_kl_loss(
@@ -627,13 +229,13 @@ def temperature_kl_loss(
         >>> temperature_kl_loss(s, s, temperature=2.0, reduction="none")
         tensor([0., 0.])
     """
-    _check_pair(student, teacher, min_ndim=2, max_ndim=None, layout="(B, C, *spatial)")
-    temperature = _check_temperature(temperature)
-    _check_bool(t_squared, "t_squared")
-    _check_choice(pool, POOLS, "pool")
-    _check_choice(reduction, REDUCTIONS, "reduction")
-    _check_weight(weight, student.shape[0])
-    with _full_precision(student):
+    check_pair(student, teacher, min_ndim=2, max_ndim=None, layout="(B, C, *spatial)")
+    temperature = check_temperature(temperature)
+    check_bool(t_squared, "t_squared")
+    check_choice(pool, POOLS, "pool")
+    check_choice(reduction, REDUCTIONS, "reduction")
+    check_weight(weight, student.shape[0])
+    with full_precision(student):
         s, t = _pooled_pair(student, teacher, pool)
         log_p_student = torch.log_softmax(s / temperature, dim=-1)
         log_p_teacher = torch.log_softmax(t / temperature, dim=-1)
@@ -642,19 +244,12 @@ def temperature_kl_loss(
         kl = kl.clamp_min(0.0)  # KL >= 0; rounding can give -9.5e-8 for equal inputs (clamp keeps NaN)
         if t_squared:
             kl = kl * temperature**2
-        return _reduce(kl, reduction, weight)
+        return reduce(kl, reduction, weight)
 
 
 # ----------------------------------------------------------------------------------------------------
 # verification: brightness-contrast confidence, Eq. 8-11
 # ----------------------------------------------------------------------------------------------------
-def _check_max_value(max_value: float) -> None:
-    if isinstance(max_value, bool) or not isinstance(max_value, numbers.Real):
-        raise ValueError(f"max_value must be a positive finite number, got {max_value!r}")
-    if not (max_value > 0 and math.isfinite(max_value)):
-        raise ValueError(f"max_value must be a positive finite number, got {max_value}")
-
-
 def luminance_confidence(rgb: Tensor, *, max_value: float = 255.0, contrast_norm: str = "max") -> Tensor:
     r"""Brightness-contrast confidence of RGB images, paper Eq. 8-11, in [0, 1].
 
@@ -695,8 +290,8 @@ def luminance_confidence(rgb: Tensor, *, max_value: float = 255.0, contrast_norm
         raise ValueError(f"rgb must have a real floating point or integer dtype, got {rgb.dtype}")
     if rgb.ndim != 4 or rgb.shape[1] != 3:
         raise ValueError(f"rgb must have shape (B, 3, H, W), got {tuple(rgb.shape)}")
-    _check_max_value(max_value)
-    _check_choice(contrast_norm, CONTRAST_NORMS, "contrast_norm")
+    check_max_value(max_value)
+    check_choice(contrast_norm, CONTRAST_NORMS, "contrast_norm")
     if rgb.numel() == 0:
         raise ValueError(f"rgb must be non-empty, got shape {tuple(rgb.shape)}")
     if not rgb.is_floating_point() and max_value < _MIN_INTEGER_WHITE:
@@ -705,7 +300,7 @@ def luminance_confidence(rgb: Tensor, *, max_value: float = 255.0, contrast_norm
             "the white level of the data (255 for uint8 images)"
         )
     dtype = torch.float64 if rgb.dtype == torch.float64 else torch.float32
-    with _full_precision(rgb):
+    with full_precision(rgb):
         unit = (rgb.to(dtype) / max_value).clamp(0.0, 1.0)  # resize overshoot: clipped (NaN stays NaN)
         weights = torch.tensor(_LUMA, dtype=dtype, device=rgb.device).view(1, 3, 1, 1)
         luminance = (unit * weights).sum(dim=1).flatten(1)  # (B, HW)
@@ -717,7 +312,7 @@ def luminance_confidence(rgb: Tensor, *, max_value: float = 255.0, contrast_norm
             contrast = contrast / _MAX_STD_UNIT_INTERVAL
         elif contrast_norm == "batch":
             low_c, high_c = contrast.min(), contrast.max()
-            contrast = _safe_divide(contrast - low_c, high_c - low_c)
+            contrast = safe_divide(contrast - low_c, high_c - low_c)
         return ((brightness + contrast) / 2).clamp(0.0, 1.0)  # [0, 1] also after rounding
 
 
@@ -738,9 +333,6 @@ def tokens_to_map(tokens: Tensor, grid: tuple[int, int], *, prefix_tokens: int =
     if not isinstance(tokens, Tensor) or tokens.ndim != 3:
         shape = tuple(tokens.shape) if isinstance(tokens, Tensor) else type(tokens).__name__
         raise ValueError(f"tokens must have shape (B, P + H*W, C), got {shape}")
-
-    def is_int(v: object) -> bool:  # Python or NumPy integers, not bools
-        return isinstance(v, numbers.Integral) and not isinstance(v, (bool, np_bool))
 
     if len(grid) != 2 or not all(is_int(g) and g > 0 for g in grid):
         raise ValueError(f"grid must be two positive ints (H, W), got {grid!r}")
@@ -795,30 +387,6 @@ class SupervisionOutput:
         if self.confidence is not None:
             out["confidence"] = float(self.confidence.detach().float().mean())
         return out
-
-
-def _check_lambda(value: float, name: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not value >= 0 or not math.isfinite(value):
-        raise ValueError(f"{name} must be a non-negative finite number, got {value!r}")
-
-
-def _check_loss_options(
-    verification: str | None, corr_mode: str, temperature: float, lambda_map: float, lambda_cos: float, lambda_kl: float
-) -> str | None:
-    """Validate the options of :func:`hierarchical_loss`; returns ``verification`` with ``"none"`` read as None."""
-    if verification == "none":
-        verification = None
-    _check_choice(verification, VERIFICATIONS, "verification")
-    _check_choice(corr_mode, CORRELATION_MODES, "corr_mode")
-    _check_temperature(temperature)
-    for value, name in ((lambda_map, "lambda_map"), (lambda_cos, "lambda_cos"), (lambda_kl, "lambda_kl")):
-        _check_lambda(value, name)
-    if lambda_map == 0 and lambda_cos == 0 and lambda_kl == 0:
-        raise ValueError(
-            "lambda_map, lambda_cos and lambda_kl are all 0: the alignment loss would be a constant without a "
-            "gradient; give at least one a positive weight (or do not use the supervision)"
-        )
-    return verification
 
 
 def _latent_terms(
@@ -906,9 +474,9 @@ def hierarchical_loss(
         >>> out.loss.backward(); out.per_layer.shape
         torch.Size([3])
     """
-    verification = _check_loss_options(verification, corr_mode, temperature, lambda_map, lambda_cos, lambda_kl)
+    verification = check_loss_options(verification, corr_mode, temperature, lambda_map, lambda_cos, lambda_kl)
     temperature = float(temperature)
-    _check_bool(normalize, "normalize")
+    check_bool(normalize, "normalize")
     if isinstance(student_maps, Tensor) or isinstance(teacher_maps, Tensor):
         raise ValueError("student_maps and teacher_maps must be sequences of (B, C, H, W) tensors, one per layer")
     student_maps, teacher_maps = list(student_maps), list(teacher_maps)
@@ -919,7 +487,7 @@ def hierarchical_loss(
         )
     for index, (s, t) in enumerate(zip(student_maps, teacher_maps, strict=True)):
         try:
-            _check_pair(s, t, min_ndim=4, max_ndim=4, layout="(B, C, H, W)")
+            check_pair(s, t, min_ndim=4, max_ndim=4, layout="(B, C, H, W)")
         except ValueError as error:
             raise ValueError(f"layer {index}: {error}") from None
         if s.shape[0] != student_maps[0].shape[0]:
@@ -928,11 +496,11 @@ def hierarchical_loss(
                 f"layer {index} has {s.shape[0]}"
             )
     batch = student_maps[0].shape[0]
-    dtype = _compute_dtype(*student_maps, *teacher_maps)
+    dtype = compute_dtype(*student_maps, *teacher_maps)
     device = student_maps[0].device
 
     if confidence is not None:
-        _check_float(confidence, "confidence")
+        check_float(confidence, "confidence")
         if confidence.shape != (batch,):
             raise ValueError(f"confidence must have shape (B,) = ({batch},), got {tuple(confidence.shape)}")
         # clamped, never inspected: a check of the values would be a host sync on every call and would let one
@@ -943,7 +511,7 @@ def hierarchical_loss(
     scale = confidence.view(-1, 1, 1, 1) if mode in ("scale_student", "scale_teacher") else None
 
     correlations, pooled = [], []
-    with _full_precision(student_maps[0]):
+    with full_precision(student_maps[0]):
         for s, t in zip(student_maps, teacher_maps, strict=True):
             s, t = s.to(dtype), t.to(dtype)
             if mode == "scale_student":

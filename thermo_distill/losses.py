@@ -6,6 +6,7 @@ from __future__ import annotations
 from torch import Tensor, nn
 
 from . import functional as F
+from ._checks import CORRELATION_MODES, POOLS, REDUCTIONS, check_bool, check_choice, check_temperature
 
 __all__ = ["CorrelationLoss", "PooledCosineLoss", "TemperatureKLLoss"]
 
@@ -25,9 +26,9 @@ class CorrelationLoss(nn.Module):
 
     def __init__(self, *, mode: str = "columns", normalize: bool = True, reduction: str = "mean") -> None:
         super().__init__()
-        F._check_choice(mode, F.CORRELATION_MODES, "mode")
-        F._check_bool(normalize, "normalize")
-        F._check_choice(reduction, F.REDUCTIONS, "reduction")
+        check_choice(mode, CORRELATION_MODES, "mode")
+        check_bool(normalize, "normalize")
+        check_choice(reduction, REDUCTIONS, "reduction")
         self.mode, self.normalize, self.reduction = mode, normalize, reduction
 
     def forward(self, student: Tensor, teacher: Tensor, weight: Tensor | None = None) -> Tensor:
@@ -59,8 +60,8 @@ class PooledCosineLoss(nn.Module):
 
     def __init__(self, *, pool: str = "max", reduction: str = "mean") -> None:
         super().__init__()
-        F._check_choice(pool, F.POOLS, "pool")
-        F._check_choice(reduction, F.REDUCTIONS, "reduction")
+        check_choice(pool, POOLS, "pool")
+        check_choice(reduction, REDUCTIONS, "reduction")
         self.pool, self.reduction = pool, reduction
 
     def forward(self, student: Tensor, teacher: Tensor, weight: Tensor | None = None) -> Tensor:
@@ -91,10 +92,10 @@ class TemperatureKLLoss(nn.Module):
         t_squared: bool = False,
     ) -> None:
         super().__init__()
-        temperature = F._check_temperature(temperature)
-        F._check_bool(t_squared, "t_squared")
-        F._check_choice(pool, F.POOLS, "pool")
-        F._check_choice(reduction, F.REDUCTIONS, "reduction")
+        temperature = check_temperature(temperature)
+        check_bool(t_squared, "t_squared")
+        check_choice(pool, POOLS, "pool")
+        check_choice(reduction, REDUCTIONS, "reduction")
         self.temperature, self.pool, self.reduction, self.t_squared = temperature, pool, reduction, t_squared
 
     def forward(self, student: Tensor, teacher: Tensor, weight: Tensor | None = None) -> Tensor:

@@ -47,8 +47,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ._checks import check_loss_options as _check_loss_options
+from ._checks import check_max_value as _check_max_value
+from ._runtime import has_data as _has_data
 from .features import FeatureTap, _find_blocks, live_taps, unwrap_model
-from .functional import SupervisionOutput, _check_loss_options, _check_max_value, _has_data, hierarchical_loss
+from .functional import SupervisionOutput, hierarchical_loss
 from .verification import LuminanceConfidence
 
 __all__ = ["HierarchicalSupervision", "SupervisionOutput", "spaced_layers", "IMAGENET_MEAN", "IMAGENET_STD"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 from torch import Tensor, nn
 
 from . import functional as F
+from ._checks import CONTRAST_NORMS, check_choice, check_max_value
 
 __all__ = ["LuminanceConfidence"]
 
@@ -29,8 +30,8 @@ class LuminanceConfidence(nn.Module):
 
     def __init__(self, max_value: float = 255.0, contrast_norm: str = "max") -> None:
         super().__init__()
-        F._check_choice(contrast_norm, F.CONTRAST_NORMS, "contrast_norm")
-        F._check_max_value(max_value)
+        check_choice(contrast_norm, CONTRAST_NORMS, "contrast_norm")
+        check_max_value(max_value)
         self.max_value, self.contrast_norm = float(max_value), contrast_norm
 
     def forward(self, rgb: Tensor) -> Tensor:
