@@ -100,6 +100,6 @@ def test_inductor_compiled_student_matches_eager_without_recompiles():
     with torch.no_grad():
         torch.testing.assert_close(compiled(thermal), reference_student(thermal), rtol=1e-4, atol=1e-6)
     compiled(thermal)
-    assert tap.pending == 0 and tap._records == []
+    assert tap.pending == 0 and tap._capture.records == []
     reference.remove()
     dynamo.reset()

@@ -5,33 +5,26 @@ and are reshaped to a ``(C, H, W)`` map (Eq. 1). :class:`FeatureTap` does that f
 already runs: it hooks the blocks, so the model's own forward (``model(x)``, ``forward_features``,
 ``forward_intermediates``, ``get_intermediate_layers``...) is all it takes, and nothing about the model changes.
 
-How it works (and why):
+A tap is three pieces, each in its own module:
 
-- *Blocks* are found without configuration: an explicit ``blocks=``; else Hugging Face models (a ``config`` with
-  ``num_hidden_layers``): the first ``nn.ModuleList`` of that length, because its attribute path differs across
-  models and transformers versions (``encoder.layer``, ``model.layer``); else the ``blocks`` container of timm
-  ``VisionTransformer``/``Eva`` and of facebookresearch/dinov3 ``DinoVisionTransformer``.
-- *Prefix tokens* (class + registers) come from the model: timm ``num_prefix_tokens`` (5 for the DINOv3 ``Eva``
-  models, 1 + 4 for ``*_reg4_*``), dinov3 ``1 + n_storage_tokens``, HF ``1 + config.num_register_tokens``; else
-  ``prefix_tokens=``; else the count beyond the patch grid.
-- *The grid* comes from the spatial size of the image entering the patch embedding (a forward pre-hook on
-  ``patch_embed`` / ``embeddings``, or on the model when it has neither) and the patch size, and is checked against
-  the token count; ``floor`` and, for dynamically padded inputs, ``ceil`` of ``size / patch`` are tried. A 256 x 640
-  input to a /16 model gives a 16 x 40 grid.
-- A capture starts when the patch embedding runs and collects each hooked block's output by reference (no copy,
-  no work in the hook: the autograd graph keeps these tensors anyway). Conversion to maps happens in :meth:`pop`.
-  Several forwards before one :meth:`pop` are concatenated along the batch, in order.
+- *what the encoder looks like*: an :class:`~thermo_distill.EncoderLayout` (blocks, widths, prefix tokens, patch
+  size, strides, channel order), found by discovery (``thermo_distill._discovery``) or declared by the user
+  (``encoder_layout=``, or the single options ``blocks=``, ``prefix_tokens=``...);
+- *the capture* (here): hooks on the patch embedding and the blocks, and the records they fill;
+- *the conversion* of what a block returned to a ``(B, C, H, W)`` map (``thermo_distill._conversion``), on the
+  captured outputs at :meth:`FeatureTap.pop` and on outputs a user extracted (:meth:`FeatureTap.maps_from`).
+
+How the capture works (and why):
+
+- A capture starts when the patch embedding runs (a forward pre-hook, which also reads the image size for the
+  grid) and collects each hooked block's output by reference (no copy, no work in the hook: the autograd graph
+  keeps these tensors anyway). Conversion to maps happens in :meth:`pop`. Several forwards before one :meth:`pop`
+  are concatenated along the batch, in order.
 - Hooks that fire during the backward pass (the recompute of activation checkpointing) are ignored, so nothing
   is stored twice; with ``grad_only=True`` forwards run without grad (validation under ``torch.no_grad()``) are
   not captured; with ``enabled=False`` nothing is captured outside :meth:`capturing`.
-- Block outputs that are tuples (older transformers layers) give their first element; lists (dinov3's multi-crop
-  path, one tensor per crop) give one map per crop, concatenated along the batch; 4-D outputs (hierarchical
-  encoders such as timm Swin, whose stages are found as ``layers`` with their widths from ``feature_info``, and CNN
-  stages) are maps with their own grid each: ``(B, H, W, C)`` ones (the model's ``output_fmt``, or the shape
-  against the stage width) are permuted to ``(B, C, H, W)``.
-
-A block output modified in place after it was captured, a block run twice in one forward, or a forward that
-stopped before a requested block raises an error at :meth:`pop` instead of returning wrong maps.
+- A block output modified in place after it was captured, a block run twice in one forward, or a forward that
+  stopped before a requested block raises an error at :meth:`pop` instead of returning wrong maps.
 
 Hooks in real loops (why they are built this way):
 
@@ -47,7 +40,7 @@ Hooks in real loops (why they are built this way):
 
 from __future__ import annotations
 
-import math
+import dataclasses
 import warnings
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -56,39 +49,18 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ._runtime import is_compiling as _is_compiling
-from .functional import tokens_to_map
+from ._conversion import MapConverter
+from ._discovery import EncoderLayout, discover, option_hint
+from ._runtime import HOOK_DICTS, drop_hook_entries, in_backward, is_compiling
 
-__all__ = ["FeatureTap", "live_taps", "unwrap_model"]
-
-_HOOK_DICTS = ("_forward_hooks", "_forward_pre_hooks")
-_HOOK_ID_SETS = ("_forward_hooks_with_kwargs", "_forward_hooks_always_called", "_forward_pre_hooks_with_kwargs")
-
-
-def _drop_hook_entries(module: nn.Module, test: Any) -> int:
-    """Delete the hooks of ``module`` for which ``test(hook)`` holds (and their ids in torch's side tables)."""
-    count = 0
-    for name in _HOOK_DICTS:
-        hooks = module.__dict__.get(name)
-        if not hooks:
-            continue
-        for key in [k for k, h in hooks.items() if test(h)]:
-            del hooks[key]
-            count += 1
-            for table in _HOOK_ID_SETS:
-                ids = module.__dict__.get(table)
-                if isinstance(ids, dict):
-                    ids.pop(key, None)
-                elif isinstance(ids, set):
-                    ids.discard(key)
-    return count
+__all__ = ["FeatureTap", "EncoderLayout", "live_taps", "unwrap_model"]
 
 
 class _InertHook:
     """What a tap's hook becomes in a pickled or deep-copied model: nothing, then removed at its first call."""
 
     def __call__(self, module: nn.Module, *rest: Any) -> None:
-        _drop_hook_entries(module, lambda hook: isinstance(hook, _InertHook))
+        drop_hook_entries(module, lambda hook: isinstance(hook, _InertHook))
 
 
 class _TapHook:
@@ -101,11 +73,12 @@ class _TapHook:
         self.tap, self.kind, self.position = tap, kind, position
 
     def __call__(self, module: nn.Module, *rest: Any) -> Any:
-        if self.kind == "input":
-            return self.tap._on_input(module, *rest)
-        if self.kind == "block":
-            return self.tap._on_block(self.position, module, *rest)
-        return self.tap._on_exit(module, *rest)
+        capture = self.tap._capture
+        if self.kind == "input":  # (module, args, kwargs)
+            return capture.on_input(*rest)
+        if self.kind == "block":  # (module, args, output)
+            return capture.on_block(self.position, rest[-1])
+        return capture.on_exit(rest[-1])
 
     def __reduce__(self) -> tuple:
         return (_InertHook, ())
@@ -124,7 +97,7 @@ def live_taps(model: nn.Module) -> list[FeatureTap]:
     """
     found: dict[int, FeatureTap] = {}
     for module in unwrap_model(model).modules():
-        for name in _HOOK_DICTS:
+        for name in HOOK_DICTS:
             for hook in (module.__dict__.get(name) or {}).values():
                 if isinstance(hook, _TapHook) and not hook.tap.removed:
                     found[id(hook.tap)] = hook.tap
@@ -151,187 +124,6 @@ def unwrap_model(model: nn.Module) -> nn.Module:
             return model
 
 
-def _in_backward() -> bool:
-    """True while the autograd engine runs a backward pass (activation-checkpoint recomputation happens there)."""
-    if _is_compiling():
-        return False
-    return torch._C._current_graph_task_id() != -1
-
-
-def _pair(value: Any, name: str) -> tuple[int, int]:
-    if isinstance(value, int) and not isinstance(value, bool):
-        value = (value, value)
-    if (
-        isinstance(value, Sequence)
-        and len(value) == 2
-        and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value)
-    ):
-        return int(value[0]), int(value[1])
-    raise ValueError(f"{name} must be a positive int or a pair of positive ints, got {value!r}")
-
-
-def _hf_config(model: nn.Module) -> Any | None:
-    config = getattr(model, "config", None)
-    return config if isinstance(getattr(config, "num_hidden_layers", None), int) else None
-
-
-def _hint(name: str, options_name: str | None) -> str:
-    """How an error message names the option ``name``: ``blocks=`` for a :class:`FeatureTap` built directly,
-    ``student_options={"blocks": ...}`` when :class:`~thermo_distill.HierarchicalSupervision` built it (it takes the
-    tap's options in that dict), so that every hint names an argument the caller can write."""
-    return f"{name}=" if options_name is None else f'{options_name}={{"{name}": ...}}'
-
-
-# Attributes that hierarchical encoders from other code use for their per-stage widths (a list, one per stage):
-# Swin-Transformer-Object-Detection / MSCRF `num_features`, PVT / SegFormer `embed_dims`, ConvNeXt `dims`.
-_STAGE_WIDTH_LISTS = ("num_features", "embed_dims", "dims", "hidden_sizes", "out_channels", "channels")
-# Attributes of one stage module that give its output width (timm stages: `out_dim`; conv stages: `out_channels`).
-_STAGE_WIDTH_ATTRS = ("out_dim", "out_channels", "dim", "embed_dim", "num_features")
-
-
-def _find_blocks(model: nn.Module, blocks: Any, options_name: str | None = None) -> tuple[list[nn.Module], str]:
-    """The encoder's blocks in execution order and the name of the rule that found them."""
-    if blocks is not None:
-        if isinstance(blocks, str):
-            try:
-                blocks = model.get_submodule(blocks)
-            except AttributeError as error:
-                raise ValueError(f"blocks={blocks!r} is not a submodule path of {type(model).__name__}") from error
-        if isinstance(blocks, nn.Module) and not isinstance(blocks, (nn.ModuleList, nn.Sequential)):
-            raise TypeError(
-                f"blocks must be an nn.ModuleList/nn.Sequential, a list of modules or a path, got "
-                f"{type(blocks).__name__}"
-            )
-        found = list(blocks)
-        if not found or not all(isinstance(b, nn.Module) for b in found):
-            raise TypeError("blocks must be a non-empty sequence of nn.Module")
-        return found, "explicit"
-    config = _hf_config(model)
-    if config is not None:
-        depth = config.num_hidden_layers
-        for _, module in model.named_modules():
-            if isinstance(module, nn.ModuleList) and len(module) == depth:
-                return list(module), "huggingface"
-        raise ValueError(
-            f"{type(model).__name__} has config.num_hidden_layers = {depth} but no nn.ModuleList of that length; "
-            f"pass {_hint('blocks', options_name)} (the list of transformer layers)"
-        )
-    container = getattr(model, "blocks", None)
-    if isinstance(container, (nn.ModuleList, nn.Sequential)) and len(container) > 0:
-        kind = (
-            "dinov3"
-            if hasattr(model, "n_storage_tokens")
-            else ("timm" if hasattr(model, "num_prefix_tokens") else "blocks")
-        )
-        return list(container), kind
-    for name in ("layers", "stages"):  # hierarchical encoders (timm Swin, MSCRF's Swin, ConvNeXt): one map a stage
-        stages = getattr(model, name, None)
-        if isinstance(stages, (nn.ModuleList, nn.Sequential)) and len(stages) > 0:
-            return list(stages), "hierarchical"
-    raise ValueError(
-        f"cannot find the blocks of {type(model).__name__}: expected a timm/dinov3 ViT (a `blocks` ModuleList), a "
-        "Hugging Face model (a ModuleList of config.num_hidden_layers layers) or a hierarchical encoder (a `layers` "
-        f"or `stages` ModuleList); pass {_hint('blocks', options_name)} (a ModuleList, a list of modules, or a "
-        "submodule path such as 'encoder.layers')"
-    )
-
-
-def _find_prefix_tokens(model: nn.Module) -> int | None:
-    value = getattr(model, "num_prefix_tokens", None)  # timm VisionTransformer / Eva
-    if isinstance(value, int):
-        return value
-    value = getattr(model, "n_storage_tokens", None)  # facebookresearch/dinov3: class token + storage tokens
-    if isinstance(value, int):
-        return 1 + value
-    config = _hf_config(model)
-    if config is not None:  # HF Dinov2 / Dinov2WithRegisters / DINOv3ViT: class token + registers
-        return 1 + int(getattr(config, "num_register_tokens", 0) or 0)
-    return None
-
-
-def _find_patch_size(model: nn.Module) -> tuple[int, int] | None:
-    candidates = (
-        getattr(getattr(model, "patch_embed", None), "patch_size", None),
-        getattr(model, "patch_size", None),
-        getattr(getattr(model, "config", None), "patch_size", None),
-    )
-    for value in candidates:
-        if value is not None and not isinstance(value, nn.Module):
-            return _pair(tuple(value) if isinstance(value, Sequence) else value, "the model's patch size")
-    return None
-
-
-def _find_width(model: nn.Module) -> int | None:
-    for value in (
-        getattr(model, "embed_dim", None),
-        getattr(model, "num_features", None),
-        getattr(getattr(model, "config", None), "hidden_size", None),
-    ):
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-    return None
-
-
-def _positive_int(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool) and value > 0
-
-
-def _find_block_widths(model: nn.Module, blocks: Sequence[nn.Module], stages: bool) -> list[tuple[int, str] | None]:
-    """Output channels of each block and where they were read, for encoders whose blocks differ in width.
-
-    In order: timm's ``feature_info``; a per-stage list on the model (``num_features``, ``embed_dims``, ``dims``,
-    ``config.hidden_sizes``..., as long as there are blocks); for stages (``stages=True``), a width attribute of the
-    stage module (``out_dim``, ``out_channels``, ``dim``...). ``None`` where nothing says. What the blocks really
-    output is compared with these at every :meth:`FeatureTap.pop`, so a wrong guess is an error, never wrong maps.
-    """
-    widths: list[tuple[int, str] | None] = [None] * len(blocks)
-    info = getattr(model, "feature_info", None)
-    if isinstance(info, (list, tuple)):
-        index = {id(b): i for i, b in enumerate(blocks)}
-        for entry in info:
-            if not isinstance(entry, dict) or not _positive_int(entry.get("num_chs")):
-                continue
-            try:
-                module = model.get_submodule(str(entry.get("module", "")))
-            except AttributeError:
-                continue
-            if id(module) in index:
-                widths[index[id(module)]] = (entry["num_chs"], "feature_info")
-    if all(w is not None for w in widths):
-        return widths
-    for owner, prefix in ((model, ""), (getattr(model, "config", None), "config.")):
-        for name in _STAGE_WIDTH_LISTS:
-            value = getattr(owner, name, None) if owner is not None else None
-            if isinstance(value, (list, tuple)) and len(value) == len(blocks) and all(map(_positive_int, value)):
-                return [w if w is not None else (int(v), prefix + name) for w, v in zip(widths, value, strict=True)]
-    if stages:
-        names = {id(m): n for n, m in model.named_modules()}
-        for i, block in enumerate(blocks):
-            for name in _STAGE_WIDTH_ATTRS:
-                value = getattr(block, name, None)
-                if widths[i] is None and _positive_int(value):
-                    widths[i] = (int(value), f"{names.get(id(block), type(block).__name__)}.{name}")
-    return widths
-
-
-def _find_norm(model: nn.Module) -> nn.Module | None:
-    for name in ("norm", "layernorm"):  # timm, dinov3, HF DINOv3ViT: `norm`; HF Dinov2: `layernorm`
-        module = getattr(model, name, None)
-        if isinstance(module, nn.Module):
-            return module
-    return None
-
-
-def _find_input_module(model: nn.Module) -> nn.Module:
-    """The module whose input is the image: the patch embedding, so that every entry point of the model
-    (``forward``, ``forward_intermediates``, ``get_intermediate_layers``) is seen; else the model itself."""
-    for name in ("patch_embed", "embeddings"):
-        module = getattr(model, name, None)
-        if isinstance(module, nn.Module):
-            return module
-    return model
-
-
 def _image_sizes(args: tuple, kwargs: dict) -> list[tuple[int, int]]:
     """Spatial sizes of the (B, C, H, W) image(s) in a call: the first 4-D tensor, or a list of them."""
     for value in (*args, *kwargs.values()):
@@ -348,6 +140,141 @@ def _tensors_of(output: Any) -> list[Tensor]:
     if isinstance(output, (list, tuple)):
         return [t for t in output if isinstance(t, Tensor)]
     return []
+
+
+def normalize_layers(layers: Sequence[int] | None, depth: int, model_name: str) -> tuple[int, ...]:
+    """Block indices (negative ones count from the end) as non-negative ones; None: every block."""
+    if layers is None:
+        return tuple(range(depth))
+    if isinstance(layers, (int, str)) or not isinstance(layers, Sequence):
+        raise TypeError(f"layers must be a sequence of block indices (e.g. [-1]) or None, got {layers!r}")
+    if len(layers) == 0:
+        raise ValueError("layers must not be empty (None means every block)")
+    out = []
+    for index in layers:
+        if isinstance(index, bool) or not isinstance(index, int):
+            raise TypeError(f"layer indices must be ints, got {index!r}")
+        if not -depth <= index < depth:
+            raise ValueError(
+                f"layer index {index} is out of range for {model_name} with {depth} blocks: valid indices are "
+                f"{-depth}..{depth - 1}"
+            )
+        out.append(index % depth)
+    return tuple(out)
+
+
+def _declaration(encoder_layout: EncoderLayout | None, **options: Any) -> EncoderLayout:
+    """``encoder_layout`` with the single options given (not None) in place of its fields."""
+    if encoder_layout is not None and not isinstance(encoder_layout, EncoderLayout):
+        raise TypeError(f"encoder_layout must be an EncoderLayout, got {type(encoder_layout).__name__}")
+    given = {k: v for k, v in options.items() if v is not None}
+    return dataclasses.replace(encoder_layout or EncoderLayout(), **given)
+
+
+class _Capture:
+    """What one tap's hooks captured since the last :meth:`FeatureTap.pop`: a record a forward (the image sizes, each
+    hooked block's output by reference and its tensors' versions, blocks run twice), started when the image enters
+    the patch embedding. Knows nothing of maps: the tap converts the records that :meth:`check` passes."""
+
+    def __init__(self, model_name: str, layers: tuple[int, ...], max_pending: int, grad_only: bool, enabled: bool):
+        self.model_name, self.layers, self.max_pending = model_name, layers, max_pending
+        self.grad_only, self.enabled = grad_only, enabled
+        self.records: list[dict] = []
+        self.current: dict | None = None
+        self.orphans = 0
+        self.dropped = 0
+
+    def clear(self) -> None:
+        self.records, self.current, self.orphans, self.dropped = [], None, 0, 0
+
+    def active(self) -> bool:
+        if not self.enabled or (self.grad_only and not torch.is_grad_enabled()):
+            return False
+        return not in_backward()
+
+    def on_input(self, args: tuple, kwargs: dict) -> None:
+        if in_backward():  # activation-checkpoint recomputation: not a forward of its own
+            return
+        if not self.active():
+            # A forward we must not capture (e.g. under no_grad): its blocks must not land in an older record.
+            self.current = None
+            return
+        sizes = _image_sizes(args, kwargs)
+        current = self.current
+        if current is not None and not current["outputs"]:
+            # The embedding runs once per crop before any block (dinov3 multi-crop lists): same forward.
+            current["sizes"].extend(sizes)
+            return
+        current = {"sizes": list(sizes), "outputs": {}, "versions": {}, "repeated": []}
+        if len(self.records) >= self.max_pending:
+            self.records.pop(0)
+            self.dropped += 1
+            if self.dropped == 1:
+                warnings.warn(
+                    f"FeatureTap on {self.model_name}: more than max_pending={self.max_pending} forwards "
+                    "captured without pop(); dropping the oldest. Call hs(rgb) after every training forward, run "
+                    "other passes under torch.no_grad(), or call hs.clear() / tap.clear()",
+                    stacklevel=4,
+                )
+        self.records.append(current)
+        self.current = current
+
+    def abort(self) -> None:
+        """The forward being captured raised: forget its record, so the next step starts clean."""
+        current = self.current
+        if current is not None:
+            self.records = [r for r in self.records if r is not current]
+            self.current = None
+
+    def on_exit(self, output: Any) -> None:
+        # torch calls always_call hooks with None when forward raised. In the backward pass (a recomputation of
+        # non-reentrant activation checkpointing) None only means the recomputation stopped early, as it does once
+        # it has what backward needs: the forward's capture must survive it.
+        if output is None and not is_compiling() and not in_backward():
+            self.abort()
+
+    def on_block(self, position: int, output: Any) -> None:
+        if in_backward():  # recomputation (see on_exit): neither a new capture nor an aborted forward
+            return
+        if output is None and not is_compiling():
+            self.abort()
+            return
+        current = self.current
+        if current is None or not self.active():
+            if current is None and self.active():
+                self.orphans += 1  # explained by pop() if nothing else was captured
+            return
+        if position in current["outputs"]:
+            current["repeated"].append(position)
+            return
+        current["outputs"][position] = output
+        if not is_compiling():
+            current["versions"][position] = [t._version for t in _tensors_of(output)]
+
+    def check(self, number: int, record: dict) -> None:
+        """Refuse a record whose maps would be wrong: a block run twice, a block missing, an output changed in place."""
+        outputs = record["outputs"]
+        where = f"forward #{number + 1} since the last pop()"
+        if record["repeated"]:
+            raise RuntimeError(
+                f"{where} ran block(s) {sorted(set(record['repeated']))} more than once; FeatureTap expects each "
+                "block to run once per forward (call the model once per input instead of reusing blocks)"
+            )
+        missing = sorted(set(self.layers) - set(outputs))
+        if missing:
+            raise RuntimeError(
+                f"{where} did not capture block(s) {missing} of {self.model_name} (captured "
+                f"{sorted(outputs)}): the forward stopped early, raised, or ran those blocks without grad. "
+                "Reentrant activation checkpointing (use_reentrant=True) runs blocks under no_grad; use "
+                "use_reentrant=False, or capture fewer layers"
+            )
+        for position, versions in record["versions"].items():
+            now = [t._version for t in _tensors_of(outputs[position])]
+            if now != versions:
+                raise RuntimeError(
+                    f"the output of block {position} was modified in place after FeatureTap captured it ({where}); "
+                    "the captured map would be wrong. Avoid in-place ops on block outputs (e.g. x += ...)"
+                )
 
 
 class FeatureTap:
@@ -385,9 +312,13 @@ class FeatureTap:
             grid are tried for hierarchical encoders.
         options_name: the argument that holds these options where the caller wrote them, for error messages
             (``HierarchicalSupervision`` passes ``"student_options"``/``"teacher_options"``); None: ``blocks=``.
+        encoder_layout: an :class:`~thermo_distill.EncoderLayout` declaring what the encoder looks like (a
+            complete one, e.g. another tap's ``encoder_layout``, replaces discovery; its None fields are
+            discovered); the single options above, where given, take the place of its fields.
 
     Attributes:
         model: the unwrapped model; ``blocks``; ``layers``: the non-negative indices; ``depth``: number of blocks;
+        ``encoder_layout``: the complete :class:`~thermo_distill.EncoderLayout` (``print`` it: one line);
         ``prefix_tokens``; ``patch_size``; ``width``: channel count read from the model (``embed_dim``,
         ``num_features`` or ``config.hidden_size``), or None; ``widths``: one per captured layer (different per
         stage for hierarchical encoders: ``feature_info``, a per-stage list such as ``num_features``, or the stage's
@@ -423,179 +354,85 @@ class FeatureTap:
         layout: str | None = None,
         strides: int | tuple[int, int] | Sequence[int | tuple[int, int]] | None = None,
         options_name: str | None = None,
+        encoder_layout: EncoderLayout | None = None,
     ) -> None:
         self.options_name = options_name
-        if layout not in (None, "NCHW", "NHWC"):
-            raise ValueError(f"layout must be 'NCHW', 'NHWC' or None (detect), got {layout!r}")
         if isinstance(max_pending, bool) or not isinstance(max_pending, int) or max_pending < 1:
             raise ValueError(f"max_pending must be a positive int, got {max_pending!r}")
         self.max_pending = max_pending
-        self.role: str | None = None  # who owns the tap (HierarchicalSupervision marks its student tap)
         self.model = unwrap_model(model)
-        found, self.kind = _find_blocks(self.model, blocks, options_name)
-        self.blocks: tuple[nn.Module, ...] = tuple(found)
-        self.depth = len(self.blocks)
-        self.layers: tuple[int, ...] = self._normalize_layers(layers)
-        if prefix_tokens is not None and (
-            isinstance(prefix_tokens, bool) or not isinstance(prefix_tokens, int) or prefix_tokens < 0
-        ):
-            raise ValueError(f"prefix_tokens must be a non-negative int or None, got {prefix_tokens!r}")
-        self.prefix_tokens = prefix_tokens if prefix_tokens is not None else _find_prefix_tokens(self.model)
-        self.patch_size = _pair(patch_size, "patch_size") if patch_size is not None else _find_patch_size(self.model)
-        self._strides = self._normalize_strides(strides)
-        found_widths = _find_block_widths(self.model, self.blocks, stages=self.kind in ("hierarchical", "explicit"))
-        block_widths = [w[0] if w is not None else None for w in found_widths]
-        self._block_widths = block_widths
-        self.width = _find_width(self.model) if self.kind != "hierarchical" else None
-        if self.kind == "hierarchical" and len({block_widths[i] for i in self.layers}) == 1:
-            self.width = block_widths[self.layers[0]]
-        # Per captured layer (hierarchical encoders: one width per stage); None where unknown.
-        self.widths: tuple[int | None, ...] = tuple(
-            block_widths[i] if block_widths[i] is not None else self.width for i in self.layers
-        )
-        model_width = "the model's embed_dim/num_features/config.hidden_size"
-        self.width_sources: tuple[str | None, ...] = tuple(
-            found_widths[i][1] if found_widths[i] is not None else (model_width if self.width is not None else None)
-            for i in self.layers
-        )
-        self._grids: dict[tuple, tuple[tuple[int, int], int]] = {}  # (block, tokens, input size) -> (grid, prefix)
-        model_format = getattr(self.model, "output_fmt", None)
-        self.layout = layout or (str(model_format) if model_format in ("NCHW", "NHWC") else None)
+        declared = _declaration(
+            encoder_layout, blocks=blocks, prefix_tokens=prefix_tokens, patch_size=patch_size, layout=layout,
+            strides=strides,
+        )  # fmt: skip
+        self.encoder_layout, found = discover(self.model, declared, option_hint(options_name))
+        self.blocks: tuple[nn.Module, ...] = found
+        self.depth = len(found)
+        self.layers: tuple[int, ...] = normalize_layers(layers, self.depth, type(self.model).__name__)
         self.norm = bool(norm)
-        self._norm_module = _find_norm(self.model) if self.norm else None
-        if self.norm and self._norm_module is None:
-            raise ValueError(f"norm=True but {type(self.model).__name__} has no final norm (`norm` or `layernorm`)")
-        self.grad_only = bool(grad_only)
-        self.enabled = bool(enabled)
-
-        self._records: list[dict] = []
-        self._current: dict | None = None
-        self._orphans = 0
-        self._dropped = 0
+        norm_module = self._norm_module()
+        entry = self.model.get_submodule(self.encoder_layout.input_module)
+        self.converter = MapConverter(
+            type(self.model).__name__, self.encoder_layout, norm_module, option_hint(options_name), type(entry).__name__
+        )
+        self._capture = _Capture(
+            type(self.model).__name__, self.layers, max_pending, grad_only=bool(grad_only), enabled=bool(enabled)
+        )
         self._handles: list[Any] = []
-        self._input_module = _find_input_module(self.model)
         for module in self.model.modules():  # hooks of a copied/unpickled tap: inert, cleared now
-            _drop_hook_entries(module, lambda hook: isinstance(hook, _InertHook))
-        self._handles.append(self._input_module.register_forward_pre_hook(_TapHook(self, "input"), with_kwargs=True))
+            drop_hook_entries(module, lambda hook: isinstance(hook, _InertHook))
+        self._handles.append(entry.register_forward_pre_hook(_TapHook(self, "input"), with_kwargs=True))
         captured = set(self.layers)
         for position, block in enumerate(self.blocks):
             # always_call: the hook also runs when the block raises (output None): that forward's record is dropped.
             kind = "block" if position in captured else "exit"
             self._handles.append(block.register_forward_hook(_TapHook(self, kind, position), always_call=True))
-        for module in dict.fromkeys((self._input_module, self.model)):
+        for module in dict.fromkeys((entry, self.model)):
             self._handles.append(module.register_forward_hook(_TapHook(self, "exit"), always_call=True))
 
-    # ---------------------------------------------------------------------------------------------------------------
-    def _hint(self, name: str) -> str:
-        return _hint(name, self.options_name)
-
-    def _normalize_strides(self, strides: Any) -> list[tuple[int, int]] | None:
-        if strides is None:
+    def _norm_module(self) -> nn.Module | None:
+        if not self.norm:
             return None
-        if isinstance(strides, int) and not isinstance(strides, bool):
-            return [_pair(strides, "strides")] * self.depth
-        if isinstance(strides, str) or not isinstance(strides, Sequence) or len(strides) != self.depth:
-            raise ValueError(
-                f"strides must be an int, or one int or (h, w) pair for each of the {self.depth} blocks, got "
-                f"{strides!r}"
-            )
-        return [_pair(v, "strides") for v in strides]
+        if self.encoder_layout.norm is None:
+            raise ValueError(f"norm=True but {type(self.model).__name__} has no final norm (`norm` or `layernorm`)")
+        return self.model.get_submodule(self.encoder_layout.norm)
 
-    def _normalize_layers(self, layers: Sequence[int] | None) -> tuple[int, ...]:
-        if layers is None:
-            return tuple(range(self.depth))
-        if isinstance(layers, (int, str)) or not isinstance(layers, Sequence):
-            raise TypeError(f"layers must be a sequence of block indices (e.g. [-1]) or None, got {layers!r}")
-        if len(layers) == 0:
-            raise ValueError("layers must not be empty (None means every block)")
-        out = []
-        for index in layers:
-            if isinstance(index, bool) or not isinstance(index, int):
-                raise TypeError(f"layer indices must be ints, got {index!r}")
-            if not -self.depth <= index < self.depth:
-                raise ValueError(
-                    f"layer index {index} is out of range for {type(self.model).__name__} with {self.depth} blocks: "
-                    f"valid indices are {-self.depth}..{self.depth - 1}"
-                )
-            out.append(index % self.depth)
-        return tuple(out)
+    # What discovery found, per layer where the wrapper reads it per layer.
+    kind = property(lambda self: self.encoder_layout.kind)
+    prefix_tokens = property(lambda self: self.encoder_layout.prefix_tokens)
+    patch_size = property(lambda self: self.encoder_layout.patch_size)
+    layout = property(lambda self: self.encoder_layout.layout)
+    widths = property(lambda self: tuple(self.encoder_layout.widths[i] for i in self.layers))
+    width_sources = property(lambda self: tuple(self.encoder_layout.width_sources[i] for i in self.layers))
 
-    def _active(self) -> bool:
-        if not self.enabled or (self.grad_only and not torch.is_grad_enabled()):
-            return False
-        return not _in_backward()
+    @property
+    def enabled(self) -> bool:
+        return self._capture.enabled
 
-    def _on_input(self, module: nn.Module, args: tuple, kwargs: dict) -> None:
-        if _in_backward():  # activation-checkpoint recomputation: not a forward of its own
-            return
-        if not self._active():
-            # A forward we must not capture (e.g. under no_grad): its blocks must not land in an older record.
-            self._current = None
-            return
-        sizes = _image_sizes(args, kwargs)
-        current = self._current
-        if current is not None and not current["outputs"]:
-            # The embedding runs once per crop before any block (dinov3 multi-crop lists): same forward.
-            current["sizes"].extend(sizes)
-            return
-        current = {"sizes": list(sizes), "outputs": {}, "versions": {}, "repeated": []}
-        if len(self._records) >= self.max_pending:
-            self._records.pop(0)
-            self._dropped += 1
-            if self._dropped == 1:
-                warnings.warn(
-                    f"FeatureTap on {type(self.model).__name__}: more than max_pending={self.max_pending} forwards "
-                    "captured without pop(); dropping the oldest. Call hs(rgb) after every training forward, run "
-                    "other passes under torch.no_grad(), or call hs.clear() / tap.clear()",
-                    stacklevel=4,
-                )
-        self._records.append(current)
-        self._current = current
+    @enabled.setter
+    def enabled(self, value: bool) -> None:
+        self._capture.enabled = bool(value)
 
-    def _abort(self) -> None:
-        """The forward being captured raised: forget its record, so the next step starts clean."""
-        current = self._current
-        if current is not None:
-            self._records = [r for r in self._records if r is not current]
-            self._current = None
+    @property
+    def grad_only(self) -> bool:
+        return self._capture.grad_only
 
-    def _on_exit(self, module: nn.Module, args: tuple, output: Any) -> None:
-        # torch calls always_call hooks with None when forward raised. In the backward pass (a recomputation of
-        # non-reentrant activation checkpointing) None only means the recomputation stopped early, as it does once
-        # it has what backward needs: the forward's capture must survive it.
-        if output is None and not _is_compiling() and not _in_backward():
-            self._abort()
-
-    def _on_block(self, position: int, module: nn.Module, args: tuple, output: Any) -> None:
-        if _in_backward():  # recomputation (see _on_exit): neither a new capture nor an aborted forward
-            return
-        if output is None and not _is_compiling():
-            self._abort()
-            return
-        current = self._current
-        if current is None or not self._active():
-            if current is None and self._active():
-                self._orphans += 1  # explained by pop() if nothing else was captured
-            return
-        if position in current["outputs"]:
-            current["repeated"].append(position)
-            return
-        current["outputs"][position] = output
-        if not _is_compiling():
-            current["versions"][position] = [t._version for t in _tensors_of(output)]
+    @property
+    def width(self) -> int | None:
+        if self.kind == "hierarchical":  # one width when every captured stage has the same
+            widths = set(self.widths)
+            return widths.pop() if len(widths) == 1 else None
+        return self.encoder_layout.width
 
     # ---------------------------------------------------------------------------------------------------------------
     @property
     def pending(self) -> int:
         """Number of forwards captured since the last :meth:`pop` / :meth:`clear`."""
-        return len(self._records)
+        return len(self._capture.records)
 
     def clear(self) -> None:
         """Drop everything captured so far."""
-        self._records = []
-        self._current = None
-        self._orphans = 0
-        self._dropped = 0
+        self._capture.clear()
 
     @contextmanager
     def capturing(self) -> Iterator[FeatureTap]:
@@ -616,20 +453,23 @@ class FeatureTap:
                 one forward, or a captured output was modified in place afterwards.
             ValueError: tokens that do not fit the input's patch grid, or forwards with different grids.
         """
-        records, orphans = self._records, self._orphans
-        self.clear()
+        capture = self._capture
+        records, orphans = capture.records, capture.orphans
+        capture.clear()
         if not records:
             hint = " with grad enabled (forwards under torch.no_grad() are not captured)" if self.grad_only else ""
             if orphans:
                 hint += (
-                    f". Its blocks did run ({orphans} calls) but no image entered "
-                    f"{type(self._input_module).__name__} with capture enabled, which is where a capture starts: "
-                    "do not run the patch embedding under no_grad, and do not call the blocks directly"
+                    f". Its blocks did run ({orphans} calls) but no image entered {self.converter.entry_name} with "
+                    "capture enabled, which is where a capture starts: do not run the patch embedding under "
+                    "no_grad, and do not call the blocks directly"
                 )
             raise RuntimeError(
                 f"FeatureTap on {type(self.model).__name__} captured nothing: run the model on an image first{hint}"
             )
-        per_record = [self._record_maps(number, record) for number, record in enumerate(records)]
+        for number, record in enumerate(records):
+            capture.check(number, record)
+        per_record = [self._record_maps(record) for record in records]
         if len(per_record) == 1:
             return per_record[0]
         maps = []
@@ -644,32 +484,9 @@ class FeatureTap:
             maps.append(torch.cat([r[slot] for r in per_record]))
         return maps
 
-    def _record_maps(self, number: int, record: dict) -> list[Tensor]:
-        outputs = record["outputs"]
-        where = f"forward #{number + 1} since the last pop()"
-        if record["repeated"]:
-            raise RuntimeError(
-                f"{where} ran block(s) {sorted(set(record['repeated']))} more than once; FeatureTap expects each "
-                "block to run once per forward (call the model once per input instead of reusing blocks)"
-            )
-        missing = sorted(set(self.layers) - set(outputs))
-        if missing:
-            raise RuntimeError(
-                f"{where} did not capture block(s) {missing} of {type(self.model).__name__} (captured "
-                f"{sorted(outputs)}): the forward stopped early, raised, or ran those blocks without grad. "
-                "Reentrant activation checkpointing (use_reentrant=True) runs blocks under no_grad; use "
-                "use_reentrant=False, or capture fewer layers"
-            )
-        for position, versions in record["versions"].items():
-            now = [t._version for t in _tensors_of(outputs[position])]
-            if now != versions:
-                raise RuntimeError(
-                    f"the output of block {position} was modified in place after FeatureTap captured it ({where}); "
-                    "the captured map would be wrong. Avoid in-place ops on block outputs (e.g. x += ...)"
-                )
-        converted: dict[int, Tensor] = {}
-        for position in set(self.layers):
-            converted[position] = self._to_map(position, outputs[position], record["sizes"])
+    def _record_maps(self, record: dict) -> list[Tensor]:
+        outputs, sizes = record["outputs"], record["sizes"]
+        converted = {p: self.converter.to_map(p, outputs[p], sizes) for p in set(self.layers)}
         return [converted[position] for position in self.layers]
 
     def maps_from(self, outputs: Sequence[Any], image_size: int | tuple[int, int] | None = None) -> list[Tensor]:
@@ -692,189 +509,7 @@ class FeatureTap:
             >>> [tuple(m.shape) for m in tap.maps_from(tokens, image_size=(32, 64))]
             [(2, 32, 2, 4), (2, 32, 2, 4)]
         """
-        if isinstance(outputs, Tensor) or not isinstance(outputs, Sequence):
-            raise TypeError(
-                f"outputs must be a sequence of tensors, one per entry of layers {list(self.layers)}, got "
-                f"{type(outputs).__name__}"
-            )
-        if len(outputs) != len(self.layers):
-            raise ValueError(
-                f"expected {len(self.layers)} outputs, one per entry of layers {list(self.layers)} in that order, got "
-                f"{len(outputs)}"
-            )
-        sizes = [] if image_size is None else [_pair(image_size, "image_size")]
-        return [
-            self._to_map(position, output, sizes, explicit=True)
-            for position, output in zip(self.layers, outputs, strict=True)
-        ]
-
-    def _to_map(self, position: int, output: Any, sizes: list[tuple[int, int]], explicit: bool = False) -> Tensor:
-        stated = None
-        if isinstance(output, list):  # dinov3 list path: one tensor per crop
-            crops = output
-            if not all(isinstance(t, Tensor) for t in crops):
-                raise ValueError(f"block {position} returned a list that is not all tensors")
-            crop_sizes = sizes[-len(crops) :] if len(sizes) >= len(crops) else [None] * len(crops)
-        elif isinstance(output, tuple):
-            # older transformers layers: (hidden_states, attentions, ...); Swin stages of detection code (MSCRF):
-            # (tokens, H, W, downsampled tokens, H/2, W/2), whose two ints are the grid of the tokens
-            if not output or not isinstance(output[0], Tensor):
-                raise ValueError(f"block {position} returned a tuple whose first element is not a tensor")
-            crops, crop_sizes = [output[0]], [sizes[-1] if sizes else None]
-            if len(output) >= 3 and all(_positive_int(v) for v in output[1:3]):
-                stated = (int(output[1]), int(output[2]))
-        elif isinstance(output, Tensor):
-            crops, crop_sizes = [output], [sizes[-1] if sizes else None]
-        else:
-            raise ValueError(
-                f"block {position} returned {type(output).__name__}; FeatureTap understands a tensor, a tuple whose "
-                "first element is the hidden states, or a list of tensors"
-            )
-        maps = [
-            self._tensor_to_map(position, t, size, stated, explicit) for t, size in zip(crops, crop_sizes, strict=True)
-        ]
-        if len(maps) == 1:
-            return maps[0]
-        if len({tuple(m.shape[1:]) for m in maps}) > 1:
-            raise ValueError(
-                f"block {position} processed {len(maps)} crops of different sizes in one forward; call the model "
-                "once per crop size"
-            )
-        return torch.cat(maps)
-
-    def _tensor_to_map(
-        self,
-        position: int,
-        tokens: Tensor,
-        size: tuple[int, int] | None,
-        stated: tuple[int, int] | None = None,
-        explicit: bool = False,
-    ) -> Tensor:
-        if tokens.ndim == 4:
-            if self.norm:
-                raise ValueError(f"norm=True applies to tokens, but block {position} returned a 4-D map")
-            return self._nchw(position, tokens)
-        if tokens.ndim != 3:
-            raise ValueError(
-                f"block {position} returned a {tokens.ndim}-D tensor {tuple(tokens.shape)}; expected tokens "
-                "(B, N, C) or a map (B, C, H, W)"
-            )
-        if stated is not None and tokens.shape[1] == stated[0] * stated[1]:
-            grid, prefix = stated, 0
-        else:
-            if size is None:
-                where = (
-                    "image_size was not given" if explicit else
-                    f"no (B, C, H, W) image reached {type(self._input_module).__name__}"
-                )  # fmt: skip
-                raise ValueError(f"cannot reshape the tokens of block {position}: {where}, so the grid is unknown")
-            if self.patch_size is None and self._strides is None and self.kind not in ("hierarchical", "explicit"):
-                raise ValueError(
-                    f"cannot reshape the tokens of block {position}: the patch size of {type(self.model).__name__} "
-                    f"is unknown; pass {self._hint('patch_size')}"
-                )
-            grid, prefix = self._grid(position, tokens.shape[1], size, explicit)
-        if self._norm_module is not None:
-            tokens = self._norm_module(tokens[:, prefix:])
-            prefix = 0
-        return tokens_to_map(tokens, grid, prefix_tokens=prefix)
-
-    def _nchw(self, position: int, output: Tensor) -> Tensor:
-        """A 4-D block output as (B, C, H, W): NHWC stages (timm Swin) are permuted (a view, no copy)."""
-        width, layout = self._block_widths[position], self.layout
-        if layout is None and width is not None:
-            if output.shape[1] == width:
-                layout = "NCHW"
-            elif output.shape[-1] == width:
-                layout = "NHWC"
-        layout = layout or "NCHW"
-        channels = output.shape[1] if layout == "NCHW" else output.shape[-1]
-        if width is not None and channels != width and self._width_is_stated(position):
-            raise ValueError(
-                f"block {position} returned {tuple(output.shape)}, read as {layout}: {channels} channels, but its "
-                f"width is {width} (feature_info); pass {self._hint('layout')} 'NCHW' or 'NHWC'"
-            )
-        return output.permute(0, 3, 1, 2) if layout == "NHWC" else output
-
-    def _width_is_stated(self, position: int) -> bool:
-        """Whether the width of block ``position`` is the model's own statement (timm ``feature_info``) rather than
-        a reading of attributes, which may be wrong (HierarchicalSupervision checks those against the output)."""
-        return position in self.layers and self.width_sources[self.layers.index(position)] == "feature_info"
-
-    def _grid(self, position: int, count: int, size: tuple[int, int], explicit: bool) -> tuple[tuple[int, int], int]:
-        key = (position, count, size, explicit)
-        found = self._grids.get(key)
-        if found is None:
-            found = self._find_grid(position, count, size, explicit)
-            if len(self._grids) > 256:  # input sizes are few in practice; keep the cache bounded anyway
-                self._grids.clear()
-            self._grids[key] = found
-        return found
-
-    def _find_grid(
-        self, position: int, count: int, size: tuple[int, int], explicit: bool
-    ) -> tuple[tuple[int, int], int]:
-        """The token grid of block ``position`` for an input of ``size``, and its prefix token count.
-
-        Tried in order: the stride given for the block (``strides=``); the patch grid (floor, then ceil for
-        dynamically padded inputs), for a ViT with the model's prefix count or whatever exceeds the grid; for
-        hierarchical encoders (and explicit blocks), the strides ``patch * 2^k`` (k = 1..6) of stages that halve
-        their grid. Except for a ViT's patch grid, the prefix must be exactly the model's count (or none), so that
-        dropped tokens are never mistaken for a coarser grid plus a prefix.
-        """
-        height, width = size
-        known = self.prefix_tokens
-        exact = [known] if known is not None else [0]
-        if explicit and 0 not in exact:
-            exact.append(0)  # tokens extracted by the user may come without their prefix (dinov3 reshape=False)
-        loose = exact if explicit and known is not None else ([known] if known is not None else [None])
-
-        def fits(grid: tuple[int, int], prefixes: list[int | None]) -> int | None:
-            if grid[0] <= 0 or grid[1] <= 0:
-                return None
-            for wanted in prefixes:
-                prefix = count - grid[0] * grid[1] if wanted is None else wanted
-                if prefix >= 0 and prefix + grid[0] * grid[1] == count:
-                    return prefix
-            return None
-
-        def grids(stride: tuple[int, int]) -> list[tuple[int, int]]:
-            floor = (height // stride[0], width // stride[1])
-            ceil = (math.ceil(height / stride[0]), math.ceil(width / stride[1]))  # timm dynamic_img_pad
-            return list(dict.fromkeys((floor, ceil)))
-
-        if self._strides is not None:
-            candidates = [(self._strides[position], exact)]
-        else:
-            patch_prefixes = exact if self.kind == "hierarchical" else loose
-            candidates = [(self.patch_size, patch_prefixes)] if self.patch_size is not None else []
-            if self.kind in ("hierarchical", "explicit"):
-                base = self.patch_size or (1, 1)
-                first = 1 if self.patch_size is not None else 0
-                candidates += [((base[0] << k, base[1] << k), exact) for k in range(first, 7)]
-        for stride, prefixes in candidates:
-            for grid in grids(stride):
-                prefix = fits(grid, prefixes)
-                if prefix is not None:
-                    return grid, prefix
-        stride = self._strides[position] if self._strides is not None else self.patch_size
-        if stride is None:
-            described = f"no stride 2^k (k = 0..6) gives a grid of {count} tokens"
-        else:
-            floor = grids(stride)[0]
-            expected = "?" if known is None else f"{known} + {floor[0]}*{floor[1]}"
-            what = "stride" if self._strides is not None else "patch size"
-            described = (
-                f"a {height}x{width} input with {what} {stride[0]}x{stride[1]} gives a {floor[0]}x{floor[1]} grid "
-                f"({expected} tokens with the prefix)"
-            )
-            if self.kind in ("hierarchical", "explicit") and self._strides is None:
-                described += ", and no stride patch * 2^k (k = 1..6) fits either"
-        raise ValueError(
-            f"block {position} output {count} tokens, but {described}; pass the right {self._hint('patch_size')} / "
-            f"{self._hint('prefix_tokens')}, {self._hint('strides')} (one stride per block, for stages with "
-            "grids of their own), or disable token dropping (patch dropout) for distillation"
-        )
+        return self.converter.maps_from(self.layers, outputs, image_size)
 
     # ---------------------------------------------------------------------------------------------------------------
     def remove(self) -> None:

@@ -49,8 +49,9 @@ from torch import Tensor, nn
 
 from ._checks import check_loss_options as _check_loss_options
 from ._checks import check_max_value as _check_max_value
+from ._discovery import find_blocks, option_hint
 from ._runtime import has_data as _has_data
-from .features import FeatureTap, _find_blocks, live_taps, unwrap_model
+from .features import FeatureTap, live_taps, unwrap_model
 from .functional import SupervisionOutput, hierarchical_loss
 from .verification import LuminanceConfidence
 
@@ -334,7 +335,9 @@ class HierarchicalSupervision(nn.Module):
             if teacher_layers is None:
                 blocks = prefixed(
                     "teacher",
-                    lambda: _find_blocks(teacher_module, taps["teacher"].get("blocks"), "teacher_options")[0],
+                    lambda: find_blocks(teacher_module, taps["teacher"].get("blocks"), option_hint("teacher_options"))[
+                        0
+                    ],
                 )
                 teacher_layers = (
                     list(student_tap.layers)

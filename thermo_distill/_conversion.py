@@ -1,0 +1,230 @@
+"""Block outputs to ``(B, C, H, W)`` maps (paper Eq. 1), from an encoder's :class:`~thermo_distill.EncoderLayout`: no
+hooks, no capture; used on what the hooks captured and on what a user extracted (the explicit path).
+
+What a block may return and how it is read:
+
+- tokens ``(B, P + H*W, C)``: the ``P`` prefix tokens (class, registers) are dropped and the patch tokens reshaped in
+  raster order on the grid of the image size (floor, then ceil for dynamically padded inputs) and the patch size;
+  for hierarchical encoders the strides ``patch * 2^k`` of stages that halve their grid, or the declared
+  ``strides``; with ``norm``, the model's final norm is applied to the patch tokens first;
+- a 4-D map ``(B, C, H, W)``, or ``(B, H, W, C)`` by the layout's channel order or, without one, by the shape
+  against the block's width; permuted to NCHW (a view);
+- a tuple: its first element (older transformers layers), with the grid the block states when its next two
+  elements are ints (the Swin stages of detection code, MSCRF's: ``(tokens, H, W, ...)``);
+- a list (dinov3's multi-crop path): one map per crop, concatenated along the batch.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from ._checks import int_pair, positive_int
+from ._discovery import EncoderLayout, Hint
+from .functional import tokens_to_map
+
+__all__ = ["MapConverter"]
+
+# Input sizes are few in practice; the grid cache is bounded anyway.
+_GRID_CACHE = 256
+
+
+class MapConverter:
+    """Converts the outputs of an encoder's blocks to maps by its layout (see the module docstring).
+
+    Args:
+        model_name: the encoder's class name, for messages.
+        layout: the encoder's complete :class:`~thermo_distill.EncoderLayout`.
+        norm: the final norm applied to token outputs, or None.
+        hint: how messages name an option (``patch_size=`` or ``student_options={"patch_size": ...}``).
+        entry_name: the class name of the module the image enters, for messages.
+    """
+
+    def __init__(
+        self, model_name: str, layout: EncoderLayout, norm: nn.Module | None, hint: Hint, entry_name: str
+    ) -> None:
+        self.model_name, self.layout, self.norm, self.hint, self.entry_name = model_name, layout, norm, hint, entry_name
+        self._grids: dict[tuple, tuple[tuple[int, int], int]] = {}  # (block, tokens, input size) -> (grid, prefix)
+
+    def maps_from(self, layers: Sequence[int], outputs: Any, image_size: Any) -> list[Tensor]:
+        """The maps of ``outputs`` extracted by the user, one per entry of ``layers``."""
+        if isinstance(outputs, Tensor) or not isinstance(outputs, Sequence):
+            raise TypeError(
+                f"outputs must be a sequence of tensors, one per entry of layers {list(layers)}, got "
+                f"{type(outputs).__name__}"
+            )
+        if len(outputs) != len(layers):
+            raise ValueError(
+                f"expected {len(layers)} outputs, one per entry of layers {list(layers)} in that order, got "
+                f"{len(outputs)}"
+            )
+        sizes = [] if image_size is None else [int_pair(image_size, "image_size")]
+        return [
+            self.to_map(position, output, sizes, explicit=True)
+            for position, output in zip(layers, outputs, strict=True)
+        ]
+
+    def to_map(self, position: int, output: Any, sizes: list[tuple[int, int]], explicit: bool = False) -> Tensor:
+        """The map of block ``position``'s ``output`` for images of ``sizes`` (one per crop; the last for one)."""
+        stated = None
+        if isinstance(output, list):  # dinov3 list path: one tensor per crop
+            crops = output
+            if not all(isinstance(t, Tensor) for t in crops):
+                raise ValueError(f"block {position} returned a list that is not all tensors")
+            crop_sizes = sizes[-len(crops) :] if len(sizes) >= len(crops) else [None] * len(crops)
+        elif isinstance(output, tuple):
+            # older transformers layers: (hidden_states, attentions, ...); Swin stages of detection code (MSCRF):
+            # (tokens, H, W, downsampled tokens, H/2, W/2), whose two ints are the grid of the tokens
+            if not output or not isinstance(output[0], Tensor):
+                raise ValueError(f"block {position} returned a tuple whose first element is not a tensor")
+            crops, crop_sizes = [output[0]], [sizes[-1] if sizes else None]
+            if len(output) >= 3 and all(positive_int(v) for v in output[1:3]):
+                stated = (int(output[1]), int(output[2]))
+        elif isinstance(output, Tensor):
+            crops, crop_sizes = [output], [sizes[-1] if sizes else None]
+        else:
+            raise ValueError(
+                f"block {position} returned {type(output).__name__}; FeatureTap understands a tensor, a tuple whose "
+                "first element is the hidden states, or a list of tensors"
+            )
+        maps = [
+            self._tensor_to_map(position, t, size, stated, explicit) for t, size in zip(crops, crop_sizes, strict=True)
+        ]
+        if len(maps) == 1:
+            return maps[0]
+        if len({tuple(m.shape[1:]) for m in maps}) > 1:
+            raise ValueError(
+                f"block {position} processed {len(maps)} crops of different sizes in one forward; call the model "
+                "once per crop size"
+            )
+        return torch.cat(maps)
+
+    def _tensor_to_map(
+        self, position: int, tokens: Tensor, size: tuple[int, int] | None, stated: tuple[int, int] | None, explicit
+    ) -> Tensor:
+        if tokens.ndim == 4:
+            if self.norm is not None:
+                raise ValueError(f"norm=True applies to tokens, but block {position} returned a 4-D map")
+            return self._nchw(position, tokens)
+        if tokens.ndim != 3:
+            raise ValueError(
+                f"block {position} returned a {tokens.ndim}-D tensor {tuple(tokens.shape)}; expected tokens "
+                "(B, N, C) or a map (B, C, H, W)"
+            )
+        layout = self.layout
+        if stated is not None and tokens.shape[1] == stated[0] * stated[1]:
+            grid, prefix = stated, 0
+        else:
+            if size is None:
+                where = "image_size was not given" if explicit else f"no (B, C, H, W) image reached {self.entry_name}"
+                raise ValueError(f"cannot reshape the tokens of block {position}: {where}, so the grid is unknown")
+            if layout.patch_size is None and layout.strides is None and layout.kind not in ("hierarchical", "explicit"):
+                raise ValueError(
+                    f"cannot reshape the tokens of block {position}: the patch size of {self.model_name} is unknown; "
+                    f"pass {self.hint('patch_size')}"
+                )
+            grid, prefix = self._grid(position, tokens.shape[1], size, explicit)
+        if self.norm is not None:
+            tokens = self.norm(tokens[:, prefix:])
+            prefix = 0
+        return tokens_to_map(tokens, grid, prefix_tokens=prefix)
+
+    def _nchw(self, position: int, output: Tensor) -> Tensor:
+        """A 4-D block output as (B, C, H, W): NHWC stages (timm Swin) are permuted (a view, no copy)."""
+        width, layout = self.layout.widths[position], self.layout.layout
+        if layout is None and width is not None:
+            if output.shape[1] == width:
+                layout = "NCHW"
+            elif output.shape[-1] == width:
+                layout = "NHWC"
+        layout = layout or "NCHW"
+        channels = output.shape[1] if layout == "NCHW" else output.shape[-1]
+        # feature_info is the model's own statement of a width; other readings may be wrong (the wrapper checks
+        # those against the output), so only it contradicts the channel order
+        if width is not None and channels != width and self.layout.width_sources[position] == "feature_info":
+            raise ValueError(
+                f"block {position} returned {tuple(output.shape)}, read as {layout}: {channels} channels, but its "
+                f"width is {width} (feature_info); pass {self.hint('layout')} 'NCHW' or 'NHWC'"
+            )
+        return output.permute(0, 3, 1, 2) if layout == "NHWC" else output
+
+    def _grid(self, position: int, count: int, size: tuple[int, int], explicit: bool) -> tuple[tuple[int, int], int]:
+        key = (position, count, size, explicit)
+        found = self._grids.get(key)
+        if found is None:
+            found = self._find_grid(position, count, size, explicit)
+            if len(self._grids) > _GRID_CACHE:
+                self._grids.clear()
+            self._grids[key] = found
+        return found
+
+    def _find_grid(
+        self, position: int, count: int, size: tuple[int, int], explicit: bool
+    ) -> tuple[tuple[int, int], int]:
+        """The token grid of block ``position`` for an input of ``size``, and its prefix token count.
+
+        Tried in order: the stride given for the block (``strides``); the patch grid (floor, then ceil for
+        dynamically padded inputs), for a ViT with the model's prefix count or whatever exceeds the grid; for
+        hierarchical encoders (and explicit blocks), the strides ``patch * 2^k`` (k = 1..6) of stages that halve
+        their grid. Except for a ViT's patch grid, the prefix must be exactly the model's count (or none), so that
+        dropped tokens are never mistaken for a coarser grid plus a prefix.
+        """
+        layout, hint = self.layout, self.hint
+        height, width = size
+        known = layout.prefix_tokens
+        exact = [known] if known is not None else [0]
+        if explicit and 0 not in exact:
+            exact.append(0)  # tokens extracted by the user may come without their prefix (dinov3 reshape=False)
+        loose = exact if explicit and known is not None else ([known] if known is not None else [None])
+        staged = layout.kind in ("hierarchical", "explicit")
+
+        def fits(grid: tuple[int, int], prefixes: list[int | None]) -> int | None:
+            if grid[0] <= 0 or grid[1] <= 0:
+                return None
+            for wanted in prefixes:
+                prefix = count - grid[0] * grid[1] if wanted is None else wanted
+                if prefix >= 0 and prefix + grid[0] * grid[1] == count:
+                    return prefix
+            return None
+
+        def grids(stride: tuple[int, int]) -> list[tuple[int, int]]:
+            floor = (height // stride[0], width // stride[1])
+            ceil = (math.ceil(height / stride[0]), math.ceil(width / stride[1]))  # timm dynamic_img_pad
+            return list(dict.fromkeys((floor, ceil)))
+
+        if layout.strides is not None:
+            candidates = [(layout.strides[position], exact)]
+        else:
+            patch_prefixes = exact if layout.kind == "hierarchical" else loose
+            candidates = [(layout.patch_size, patch_prefixes)] if layout.patch_size is not None else []
+            if staged:
+                base = layout.patch_size or (1, 1)
+                first = 1 if layout.patch_size is not None else 0
+                candidates += [((base[0] << k, base[1] << k), exact) for k in range(first, 7)]
+        for stride, prefixes in candidates:
+            for grid in grids(stride):
+                prefix = fits(grid, prefixes)
+                if prefix is not None:
+                    return grid, prefix
+        stride = layout.strides[position] if layout.strides is not None else layout.patch_size
+        if stride is None:
+            described = f"no stride 2^k (k = 0..6) gives a grid of {count} tokens"
+        else:
+            floor = grids(stride)[0]
+            expected = "?" if known is None else f"{known} + {floor[0]}*{floor[1]}"
+            what = "stride" if layout.strides is not None else "patch size"
+            described = (
+                f"a {height}x{width} input with {what} {stride[0]}x{stride[1]} gives a {floor[0]}x{floor[1]} grid "
+                f"({expected} tokens with the prefix)"
+            )
+            if staged and layout.strides is None:
+                described += ", and no stride patch * 2^k (k = 1..6) fits either"
+        raise ValueError(
+            f"block {position} output {count} tokens, but {described}; pass the right {hint('patch_size')} / "
+            f"{hint('prefix_tokens')}, {hint('strides')} (one stride per block, for stages with grids of their "
+            "own), or disable token dropping (patch dropout) for distillation"
+        )
