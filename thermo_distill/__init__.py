@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from . import functional, metrics
-from .features import FeatureTap
+from .features import EncoderLayout, FeatureTap
 from .functional import SupervisionOutput
 from .losses import CorrelationLoss, PooledCosineLoss, TemperatureKLLoss
 from .supervision import IMAGENET_MEAN, IMAGENET_STD, HierarchicalSupervision
@@ -20,6 +20,7 @@ __all__ = [
     "TemperatureKLLoss",
     "LuminanceConfidence",
     "FeatureTap",
+    "EncoderLayout",
     "HierarchicalSupervision",
     "SupervisionOutput",
     "IMAGENET_MEAN",

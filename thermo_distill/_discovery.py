@@ -34,7 +34,7 @@ from torch import nn
 
 from ._checks import int_pair, positive_int
 
-__all__ = ["EncoderLayout", "discover", "option_hint", "Hint"]
+__all__ = ["EncoderLayout", "declare", "discover", "find_blocks", "option_hint", "Hint"]
 
 Hint = Callable[[str], str]
 
@@ -289,12 +289,20 @@ def _strides(value: Any, depth: int) -> tuple[tuple[int, int], ...] | None:
     return tuple(int_pair(v, "strides") for v in value)
 
 
-def _declared_widths(value: Any, depth: int) -> tuple[int, ...]:
+def _declared_widths(value: Any, depth: int) -> tuple[int | None, ...]:
     if positive_int(value):
         return (int(value),) * depth
-    if isinstance(value, Sequence) and len(value) == depth and all(positive_int(v) for v in value):
-        return tuple(int(v) for v in value)
-    raise ValueError(f"widths must be a positive int or {depth} positive ints (one per block), got {value!r}")
+    if isinstance(value, Sequence) and len(value) == depth and all(v is None or positive_int(v) for v in value):
+        return tuple(None if v is None else int(v) for v in value)
+    raise ValueError(f"widths must be a positive int or {depth} positive ints or None (one per block), got {value!r}")
+
+
+def declare(encoder_layout: EncoderLayout | None, **options: Any) -> EncoderLayout:
+    """``encoder_layout`` (or an empty declaration) with the single options given (not None) in its fields."""
+    if encoder_layout is not None and not isinstance(encoder_layout, EncoderLayout):
+        raise TypeError(f"encoder_layout must be an EncoderLayout, got {type(encoder_layout).__name__}")
+    given = {k: v for k, v in options.items() if v is not None}
+    return dataclasses.replace(encoder_layout or EncoderLayout(), **given)
 
 
 def discover(
@@ -321,7 +329,7 @@ def discover(
     width = _find_width(model) if kind != "hierarchical" else None
     if declared.widths is not None:
         widths = _declared_widths(declared.widths, depth)
-        sources = tuple(declared.width_sources or ("encoder_layout widths",) * depth)
+        sources = tuple(declared.width_sources or ("encoder_layout",) * depth)
     else:
         found = _find_block_widths(model, blocks, stages=kind in ("hierarchical", "explicit"))
         widths = tuple(w[0] if w is not None else width for w in found)

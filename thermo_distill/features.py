@@ -40,8 +40,6 @@ Hooks in real loops (why they are built this way):
 
 from __future__ import annotations
 
-import dataclasses
-import warnings
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any
@@ -49,9 +47,11 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from ._capture import Capture
 from ._conversion import MapConverter
-from ._discovery import EncoderLayout, discover, option_hint
-from ._runtime import HOOK_DICTS, drop_hook_entries, in_backward, is_compiling
+from ._discovery import EncoderLayout, declare, discover, option_hint
+from ._pairing import select_layers
+from ._runtime import HOOK_DICTS, drop_hook_entries
 
 __all__ = ["FeatureTap", "EncoderLayout", "live_taps", "unwrap_model"]
 
@@ -124,159 +124,6 @@ def unwrap_model(model: nn.Module) -> nn.Module:
             return model
 
 
-def _image_sizes(args: tuple, kwargs: dict) -> list[tuple[int, int]]:
-    """Spatial sizes of the (B, C, H, W) image(s) in a call: the first 4-D tensor, or a list of them."""
-    for value in (*args, *kwargs.values()):
-        if isinstance(value, Tensor) and value.ndim == 4:
-            return [(int(value.shape[-2]), int(value.shape[-1]))]
-        if isinstance(value, (list, tuple)) and value and all(isinstance(v, Tensor) and v.ndim == 4 for v in value):
-            return [(int(v.shape[-2]), int(v.shape[-1])) for v in value]
-    return []
-
-
-def _tensors_of(output: Any) -> list[Tensor]:
-    if isinstance(output, Tensor):
-        return [output]
-    if isinstance(output, (list, tuple)):
-        return [t for t in output if isinstance(t, Tensor)]
-    return []
-
-
-def normalize_layers(layers: Sequence[int] | None, depth: int, model_name: str) -> tuple[int, ...]:
-    """Block indices (negative ones count from the end) as non-negative ones; None: every block."""
-    if layers is None:
-        return tuple(range(depth))
-    if isinstance(layers, (int, str)) or not isinstance(layers, Sequence):
-        raise TypeError(f"layers must be a sequence of block indices (e.g. [-1]) or None, got {layers!r}")
-    if len(layers) == 0:
-        raise ValueError("layers must not be empty (None means every block)")
-    out = []
-    for index in layers:
-        if isinstance(index, bool) or not isinstance(index, int):
-            raise TypeError(f"layer indices must be ints, got {index!r}")
-        if not -depth <= index < depth:
-            raise ValueError(
-                f"layer index {index} is out of range for {model_name} with {depth} blocks: valid indices are "
-                f"{-depth}..{depth - 1}"
-            )
-        out.append(index % depth)
-    return tuple(out)
-
-
-def _declaration(encoder_layout: EncoderLayout | None, **options: Any) -> EncoderLayout:
-    """``encoder_layout`` with the single options given (not None) in place of its fields."""
-    if encoder_layout is not None and not isinstance(encoder_layout, EncoderLayout):
-        raise TypeError(f"encoder_layout must be an EncoderLayout, got {type(encoder_layout).__name__}")
-    given = {k: v for k, v in options.items() if v is not None}
-    return dataclasses.replace(encoder_layout or EncoderLayout(), **given)
-
-
-class _Capture:
-    """What one tap's hooks captured since the last :meth:`FeatureTap.pop`: a record a forward (the image sizes, each
-    hooked block's output by reference and its tensors' versions, blocks run twice), started when the image enters
-    the patch embedding. Knows nothing of maps: the tap converts the records that :meth:`check` passes."""
-
-    def __init__(self, model_name: str, layers: tuple[int, ...], max_pending: int, grad_only: bool, enabled: bool):
-        self.model_name, self.layers, self.max_pending = model_name, layers, max_pending
-        self.grad_only, self.enabled = grad_only, enabled
-        self.records: list[dict] = []
-        self.current: dict | None = None
-        self.orphans = 0
-        self.dropped = 0
-
-    def clear(self) -> None:
-        self.records, self.current, self.orphans, self.dropped = [], None, 0, 0
-
-    def active(self) -> bool:
-        if not self.enabled or (self.grad_only and not torch.is_grad_enabled()):
-            return False
-        return not in_backward()
-
-    def on_input(self, args: tuple, kwargs: dict) -> None:
-        if in_backward():  # activation-checkpoint recomputation: not a forward of its own
-            return
-        if not self.active():
-            # A forward we must not capture (e.g. under no_grad): its blocks must not land in an older record.
-            self.current = None
-            return
-        sizes = _image_sizes(args, kwargs)
-        current = self.current
-        if current is not None and not current["outputs"]:
-            # The embedding runs once per crop before any block (dinov3 multi-crop lists): same forward.
-            current["sizes"].extend(sizes)
-            return
-        current = {"sizes": list(sizes), "outputs": {}, "versions": {}, "repeated": []}
-        if len(self.records) >= self.max_pending:
-            self.records.pop(0)
-            self.dropped += 1
-            if self.dropped == 1:
-                warnings.warn(
-                    f"FeatureTap on {self.model_name}: more than max_pending={self.max_pending} forwards "
-                    "captured without pop(); dropping the oldest. Call hs(rgb) after every training forward, run "
-                    "other passes under torch.no_grad(), or call hs.clear() / tap.clear()",
-                    stacklevel=4,
-                )
-        self.records.append(current)
-        self.current = current
-
-    def abort(self) -> None:
-        """The forward being captured raised: forget its record, so the next step starts clean."""
-        current = self.current
-        if current is not None:
-            self.records = [r for r in self.records if r is not current]
-            self.current = None
-
-    def on_exit(self, output: Any) -> None:
-        # torch calls always_call hooks with None when forward raised. In the backward pass (a recomputation of
-        # non-reentrant activation checkpointing) None only means the recomputation stopped early, as it does once
-        # it has what backward needs: the forward's capture must survive it.
-        if output is None and not is_compiling() and not in_backward():
-            self.abort()
-
-    def on_block(self, position: int, output: Any) -> None:
-        if in_backward():  # recomputation (see on_exit): neither a new capture nor an aborted forward
-            return
-        if output is None and not is_compiling():
-            self.abort()
-            return
-        current = self.current
-        if current is None or not self.active():
-            if current is None and self.active():
-                self.orphans += 1  # explained by pop() if nothing else was captured
-            return
-        if position in current["outputs"]:
-            current["repeated"].append(position)
-            return
-        current["outputs"][position] = output
-        if not is_compiling():
-            current["versions"][position] = [t._version for t in _tensors_of(output)]
-
-    def check(self, number: int, record: dict) -> None:
-        """Refuse a record whose maps would be wrong: a block run twice, a block missing, an output changed in place."""
-        outputs = record["outputs"]
-        where = f"forward #{number + 1} since the last pop()"
-        if record["repeated"]:
-            raise RuntimeError(
-                f"{where} ran block(s) {sorted(set(record['repeated']))} more than once; FeatureTap expects each "
-                "block to run once per forward (call the model once per input instead of reusing blocks)"
-            )
-        missing = sorted(set(self.layers) - set(outputs))
-        if missing:
-            raise RuntimeError(
-                f"{where} did not capture block(s) {missing} of {self.model_name} (captured "
-                f"{sorted(outputs)}): the forward stopped early, raised, or ran those blocks without grad. "
-                "Reentrant activation checkpointing (use_reentrant=True) runs blocks under no_grad; use "
-                "use_reentrant=False, or capture fewer layers"
-            )
-        for position, versions in record["versions"].items():
-            now = [t._version for t in _tensors_of(outputs[position])]
-            if now != versions:
-                raise RuntimeError(
-                    f"the output of block {position} was modified in place after FeatureTap captured it ({where}); "
-                    "the captured map would be wrong. Avoid in-place ops on block outputs (e.g. x += ...)"
-                )
-
-
 class FeatureTap:
     """Forward hooks that capture the patch-token maps of chosen blocks of a ViT (or the maps of CNN stages).
 
@@ -315,6 +162,7 @@ class FeatureTap:
         encoder_layout: an :class:`~thermo_distill.EncoderLayout` declaring what the encoder looks like (a
             complete one, e.g. another tap's ``encoder_layout``, replaces discovery; its None fields are
             discovered); the single options above, where given, take the place of its fields.
+        attach: hook the model (default). ``False``: no hooks, for :meth:`maps_from` alone (``removed`` is True).
 
     Attributes:
         model: the unwrapped model; ``blocks``; ``layers``: the non-negative indices; ``depth``: number of blocks;
@@ -355,30 +203,33 @@ class FeatureTap:
         strides: int | tuple[int, int] | Sequence[int | tuple[int, int]] | None = None,
         options_name: str | None = None,
         encoder_layout: EncoderLayout | None = None,
+        attach: bool = True,
     ) -> None:
         self.options_name = options_name
         if isinstance(max_pending, bool) or not isinstance(max_pending, int) or max_pending < 1:
             raise ValueError(f"max_pending must be a positive int, got {max_pending!r}")
         self.max_pending = max_pending
         self.model = unwrap_model(model)
-        declared = _declaration(
+        declared = declare(
             encoder_layout, blocks=blocks, prefix_tokens=prefix_tokens, patch_size=patch_size, layout=layout,
             strides=strides,
         )  # fmt: skip
         self.encoder_layout, found = discover(self.model, declared, option_hint(options_name))
         self.blocks: tuple[nn.Module, ...] = found
         self.depth = len(found)
-        self.layers: tuple[int, ...] = normalize_layers(layers, self.depth, type(self.model).__name__)
+        self.layers: tuple[int, ...] = select_layers(layers, self.depth, type(self.model).__name__)
         self.norm = bool(norm)
         norm_module = self._norm_module()
         entry = self.model.get_submodule(self.encoder_layout.input_module)
         self.converter = MapConverter(
             type(self.model).__name__, self.encoder_layout, norm_module, option_hint(options_name), type(entry).__name__
         )
-        self._capture = _Capture(
+        self._capture = Capture(
             type(self.model).__name__, self.layers, max_pending, grad_only=bool(grad_only), enabled=bool(enabled)
         )
         self._handles: list[Any] = []
+        if not attach:
+            return
         for module in self.model.modules():  # hooks of a copied/unpickled tap: inert, cleared now
             drop_hook_entries(module, lambda hook: isinstance(hook, _InertHook))
         self._handles.append(entry.register_forward_pre_hook(_TapHook(self, "input"), with_kwargs=True))
