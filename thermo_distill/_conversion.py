@@ -7,10 +7,17 @@ What a block may return and how it is read:
   raster order on the grid of the image size (floor, then ceil for dynamically padded inputs) and the patch size;
   for hierarchical encoders the strides ``patch * 2^k`` of stages that halve their grid, or the declared
   ``strides``; with ``norm``, the model's final norm is applied to the patch tokens first;
-- a 4-D map ``(B, C, H, W)``, or ``(B, H, W, C)`` by the layout's channel order or, without one, by the shape
-  against the block's width; permuted to NCHW (a view);
-- a tuple: its first element (older transformers layers), with the grid the block states when its next two
-  elements are ints (the Swin stages of detection code, MSCRF's: ``(tokens, H, W, ...)``);
+- tokens of an encoder whose layout holds them in another order than raster (``token_order="mask-unit"``: Hiera)
+  are refused, with the way to pass maps in place (the explicit path): a reshape would put their values in the
+  wrong places;
+- a 4-D map captured from a block: ``(B, C, H, W)``, or ``(B, H, W, C)`` by the layout's channel order or, without
+  one, by the shape against the block's width; permuted to NCHW (a view). A 4-D map the user extracted (the
+  explicit path) is in the layout of where it came from, not of the blocks: ``(B, C, H, W)`` (timm
+  ``forward_intermediates``, which permutes timm Swin's NHWC stages, dinov3 ``get_intermediate_layers``) unless
+  the call says ``layout="NHWC"`` (HF Hiera's ``reshaped_hidden_states``);
+- a tuple: its first element (older transformers layers; HF PvtV2's ``((tokens,), H, W)`` nests it once more),
+  with the grid the block states when its next two elements are ints (the Swin stages of detection code, MSCRF's:
+  ``(tokens, H, W, ...)``; PvtV2);
 - a list (dinov3's multi-crop path): one map per crop, concatenated along the batch.
 """
 
@@ -27,10 +34,14 @@ from ._checks import int_pair, positive_int
 from ._discovery import EncoderLayout, Hint
 from .functional import tokens_to_map
 
-__all__ = ["MapConverter"]
+__all__ = ["MapConverter", "GridError"]
 
 # Input sizes are few in practice; the grid cache is bounded anyway.
 _GRID_CACHE = 256
+
+
+class GridError(ValueError):
+    """Tokens that fit no grid of the image size they were given (the caller may know why: another image size)."""
 
 
 class MapConverter:
@@ -50,8 +61,13 @@ class MapConverter:
         self.model_name, self.layout, self.norm, self.hint, self.entry_name = model_name, layout, norm, hint, entry_name
         self._grids: dict[tuple, tuple[tuple[int, int], int]] = {}  # (block, tokens, input size) -> (grid, prefix)
 
-    def maps_from(self, layers: Sequence[int], outputs: Any, image_size: Any) -> list[Tensor]:
-        """The maps of ``outputs`` extracted by the user, one per entry of ``layers``."""
+    def maps_from(
+        self, layers: Sequence[int], outputs: Any, image_size: Any, layout: str | None = None
+    ) -> list[Tensor]:
+        """The maps of ``outputs`` extracted by the user, one per entry of ``layers``; 4-D ones in ``layout``
+        (None: ``"NCHW"``, what ``forward_intermediates`` returns), never in the blocks' layout."""
+        if layout not in (None, "NCHW", "NHWC"):
+            raise ValueError(f"layout must be 'NCHW' or 'NHWC' (the layout of the 4-D maps passed), got {layout!r}")
         if isinstance(outputs, Tensor) or not isinstance(outputs, Sequence):
             raise TypeError(
                 f"outputs must be a sequence of tensors, one per entry of layers {list(layers)}, got "
@@ -64,12 +80,13 @@ class MapConverter:
             )
         sizes = [] if image_size is None else [int_pair(image_size, "image_size")]
         return [
-            self.to_map(position, output, sizes, explicit=True)
+            self.to_map(position, output, sizes, explicit=layout or "NCHW")
             for position, output in zip(layers, outputs, strict=True)
         ]
 
-    def to_map(self, position: int, output: Any, sizes: list[tuple[int, int]], explicit: bool = False) -> Tensor:
-        """The map of block ``position``'s ``output`` for images of ``sizes`` (one per crop; the last for one)."""
+    def to_map(self, position: int, output: Any, sizes: list[tuple[int, int]], explicit: str | None = None) -> Tensor:
+        """The map of block ``position``'s ``output`` for images of ``sizes`` (one per crop; the last for one);
+        ``explicit``: the layout of a 4-D output the user extracted (None: a captured block output)."""
         stated = None
         if isinstance(output, list):  # dinov3 list path: one tensor per crop
             crops = output
@@ -79,9 +96,17 @@ class MapConverter:
         elif isinstance(output, tuple):
             # older transformers layers: (hidden_states, attentions, ...); Swin stages of detection code (MSCRF):
             # (tokens, H, W, downsampled tokens, H/2, W/2), whose two ints are the grid of the tokens
-            if not output or not isinstance(output[0], Tensor):
-                raise ValueError(f"block {position} returned a tuple whose first element is not a tensor")
-            crops, crop_sizes = [output[0]], [sizes[-1] if sizes else None]
+            head = output[0] if output else None
+            if isinstance(head, (tuple, list)) and head and isinstance(head[0], Tensor):
+                head = head[0]  # HF PvtV2: ((tokens, [attentions]), H, W)
+            if not isinstance(head, Tensor):
+                raise ValueError(
+                    f"block {position} returned a tuple whose first element is "
+                    f"{type(head).__name__ if output else 'missing'}, not a tensor (or a tuple starting with one); "
+                    f"pass {self.hint('blocks')} modules that return their tokens or maps (e.g. the blocks inside "
+                    "that stage)"
+                )
+            crops, crop_sizes = [head], [sizes[-1] if sizes else None]
             if len(output) >= 3 and all(positive_int(v) for v in output[1:3]):
                 stated = (int(output[1]), int(output[2]))
         elif isinstance(output, Tensor):
@@ -104,30 +129,41 @@ class MapConverter:
         return torch.cat(maps)
 
     def _tensor_to_map(
-        self, position: int, tokens: Tensor, size: tuple[int, int] | None, stated: tuple[int, int] | None, explicit
+        self,
+        position: int,
+        tokens: Tensor,
+        size: tuple[int, int] | None,
+        stated: tuple[int, int] | None,
+        explicit: str | None,
     ) -> Tensor:
         if tokens.ndim == 4:
             if self.norm is not None:
                 raise ValueError(f"norm=True applies to tokens, but block {position} returned a 4-D map")
-            return self._nchw(position, tokens)
+            return self._nchw(position, tokens) if explicit is None else self._explicit_nchw(position, tokens, explicit)
         if tokens.ndim != 3:
             raise ValueError(
                 f"block {position} returned a {tokens.ndim}-D tensor {tuple(tokens.shape)}; expected tokens "
                 "(B, N, C) or a map (B, C, H, W)"
             )
         layout = self.layout
+        if layout.token_order not in (None, "raster"):
+            self._refuse_token_order(position, explicit is not None)
         if stated is not None and tokens.shape[1] == stated[0] * stated[1]:
             grid, prefix = stated, 0
         else:
             if size is None:
-                where = "image_size was not given" if explicit else f"no (B, C, H, W) image reached {self.entry_name}"
+                where = (
+                    "image_size was not given"
+                    if explicit is not None
+                    else f"no (B, C, H, W) image reached {self.entry_name}"
+                )
                 raise ValueError(f"cannot reshape the tokens of block {position}: {where}, so the grid is unknown")
             if layout.patch_size is None and layout.strides is None and layout.kind not in ("hierarchical", "explicit"):
                 raise ValueError(
                     f"cannot reshape the tokens of block {position}: the patch size of {self.model_name} is unknown; "
                     f"pass {self.hint('patch_size')}"
                 )
-            grid, prefix = self._grid(position, tokens.shape[1], size, explicit)
+            grid, prefix = self._grid(position, tokens.shape[1], size, explicit is not None)
         if self.norm is not None:
             tokens = self.norm(tokens[:, prefix:])
             prefix = 0
@@ -149,6 +185,36 @@ class MapConverter:
             raise ValueError(
                 f"block {position} returned {tuple(output.shape)}, read as {layout}: {channels} channels, but its "
                 f"width is {width} (feature_info); pass {self.hint('layout')} 'NCHW' or 'NHWC'"
+            )
+        return output.permute(0, 3, 1, 2) if layout == "NHWC" else output
+
+    def _refuse_token_order(self, position: int, explicit: bool) -> None:
+        where = "were passed as tokens" if explicit else "returned tokens"
+        raise ValueError(
+            f"block {position} of {self.model_name} {where} in {self.layout.token_order} order (Hiera unrolls its "
+            "tokens into mask units; only the model's own reroll puts them back in place), so no reshape gives its "
+            "map: the values would land in the wrong places. Pass maps in place through the explicit path: build "
+            "HierarchicalSupervision(..., capture=False) and call hs(rgb, student_maps=maps), with timm "
+            "maps = model.forward_intermediates(x, indices=list(hs.layers), intermediates_only=True) (NCHW), or "
+            "Hugging Face out = model(x, output_hidden_states=True); maps = [out.reshaped_hidden_states[i + 1] for "
+            "i in hs.layers] with hs(rgb, student_maps=maps, maps_layout='NHWC'). If this encoder's tokens are in "
+            f"raster order, declare it with {self.hint('encoder_layout')} (an EncoderLayout(token_order='raster'))"
+        )
+
+    def _explicit_nchw(self, position: int, output: Tensor, layout: str) -> Tensor:
+        """A 4-D map the user extracted, in the declared ``layout`` of its source, as (B, C, H, W). A map whose
+        channels contradict the block's width where the other layout would fit is refused, naming ``layout``."""
+        width = self.layout.widths[position]
+        channels, other = (
+            (output.shape[1], output.shape[-1]) if layout == "NCHW" else (output.shape[-1], output.shape[1])
+        )
+        if width is not None and channels != width and other == width:
+            flip = "NHWC" if layout == "NCHW" else "NCHW"
+            raise ValueError(
+                f"the map for block {position} is {tuple(output.shape)}: read as {layout} (the layout of the maps "
+                f"passed, {'by default' if layout == 'NCHW' else 'as declared'}) it has {channels} channels, but the "
+                f"block is {width} wide, which its {flip} reading gives; if the maps are {flip}, pass "
+                f"maps_layout={flip!r} to hs(rgb, student_maps=...) (layout={flip!r} to FeatureTap.maps_from)"
             )
         return output.permute(0, 3, 1, 2) if layout == "NHWC" else output
 
@@ -223,7 +289,7 @@ class MapConverter:
             )
             if staged and layout.strides is None:
                 described += ", and no stride patch * 2^k (k = 1..6) fits either"
-        raise ValueError(
+        raise GridError(
             f"block {position} output {count} tokens, but {described}; pass the right {hint('patch_size')} / "
             f"{hint('prefix_tokens')}, {hint('strides')} (one stride per block, for stages with grids of their "
             "own), or disable token dropping (patch dropout) for distillation"

@@ -11,16 +11,30 @@ prints in one line (``str``), its ``repr`` can be written back as code, and it c
 
 The rules (timm's ``FeatureInfo`` idea: a model declares its stages; here the declaration is read off the model):
 
-- *blocks*: ``blocks=``; else Hugging Face models (a ``config`` with ``num_hidden_layers``): the first
-  ``nn.ModuleList`` of that length, as its path differs across models and transformers versions; else the ``blocks``
-  container (timm ``VisionTransformer``/``Eva``, facebookresearch/dinov3 ``DinoVisionTransformer``); else the
-  ``layers``/``stages`` of a hierarchical encoder (timm Swin, MSCRF's Swin, ConvNeXt).
-- *prefix tokens*: timm ``num_prefix_tokens``, dinov3 ``1 + n_storage_tokens``, HF ``1 + config.num_register_tokens``.
-- *patch size*: ``patch_embed.patch_size``, ``patch_size``, ``config.patch_size``.
+- *blocks*: ``blocks=``; else hierarchical Hugging Face models (a ``config`` with a ``depths`` list: Swin, Swinv2,
+  PvtV2, Hiera): the first ``nn.ModuleList`` of ``len(depths)`` stages, and of a stage that merges patches at its end
+  (a ``downsample`` after its ``blocks``: HF Swin/Swinv2, whose stage output is the merged grid) its last block,
+  which returns the stage's own features; else Hugging Face ViTs (a ``config`` with ``num_hidden_layers``): the
+  first ``nn.ModuleList`` of that length, as its path differs across models and transformers versions; else the
+  ``blocks`` container (timm ``VisionTransformer``/``Eva``, facebookresearch/dinov3 ``DinoVisionTransformer``), of
+  which a model whose ``feature_info`` names some blocks at several reductions (timm Hiera) takes those stage ends,
+  and a container of block lists (timm Twins: lists that are never called) the last block of each list; else the
+  ``layers``/``stages`` of a hierarchical encoder (timm Swin, MSCRF's Swin, ConvNeXt). A block must be a module
+  that runs (an ``nn.ModuleList`` has no forward, so a hook on it never fires): one that cannot is refused.
+- *prefix tokens*: timm ``num_prefix_tokens``, dinov3 ``1 + n_storage_tokens``, HF ``1 + config.num_register_tokens``
+  (none for hierarchical HF models).
+- *patch size*: ``patch_embed.patch_size``, ``patch_size``, ``patch_stride`` (Hiera: a 7x7 kernel at stride 4),
+  ``config.patch_stride``, ``config.patch_size``.
 - *widths*: timm ``feature_info``; a per-stage list (``num_features``, ``embed_dims``, ``dims``,
-  ``config.hidden_sizes``...); a stage's own ``out_dim``/``out_channels``/``dim``; the model's ``embed_dim``/
-  ``num_features``/``config.hidden_size`` for the blocks of a ViT.
+  ``config.hidden_sizes``...); for hierarchical HF models without one, ``config.embed_dim`` times
+  ``config.embed_dim_multiplier`` (2 by default: Swin's doubling) per stage; a stage's own
+  ``out_dim``/``out_channels``/``dim``; the model's ``embed_dim``/``num_features``/``config.hidden_size`` for the
+  blocks of a ViT.
 - *channel order* of 4-D block outputs: the model's ``output_fmt`` (timm Swin: NHWC), else read from each output.
+- *token order* of token outputs: ``"raster"`` (row by row, what a reshape reads), or ``"mask-unit"`` for a model
+  with a ``reroll`` (timm Hiera, on the model; HF Hiera, on its ``encoder``): its blocks hold the tokens unrolled
+  into mask units, and only the model's own reroll (``forward_intermediates``, ``reshaped_hidden_states``) puts
+  them back in place, so such tokens are refused (the message names the explicit path), never reshaped.
 """
 
 from __future__ import annotations
@@ -39,6 +53,7 @@ __all__ = ["EncoderLayout", "declare", "discover", "find_blocks", "option_hint",
 Hint = Callable[[str], str]
 
 LAYOUTS = ("NCHW", "NHWC")
+TOKEN_ORDERS = ("raster", "mask-unit")
 # Attributes that hierarchical encoders from other code use for their per-stage widths (a list, one per stage):
 # Swin-Transformer-Object-Detection / MSCRF `num_features`, PVT / SegFormer `embed_dims`, ConvNeXt `dims`.
 _STAGE_WIDTH_LISTS = ("num_features", "embed_dims", "dims", "hidden_sizes", "out_channels", "channels")
@@ -73,6 +88,8 @@ class EncoderLayout:
         layout: channel order of 4-D block outputs, ``"NCHW"`` or ``"NHWC"``; None: read from each output.
         input_module: the path of the module whose input is the image (the patch embedding; ``""``: the model).
         norm: the path of the final norm (for ``norm=True``), or None.
+        token_order: the order of the tokens in token outputs: ``"raster"`` (row by row on the grid) or
+            ``"mask-unit"`` (Hiera's unrolled order: refused, as no reshape puts them in place).
 
     Example:
         >>> import timm
@@ -97,10 +114,11 @@ class EncoderLayout:
     layout: str | None = None
     input_module: str | None = None
     norm: str | None = None
+    token_order: str | None = None
 
     def __str__(self) -> str:
         depth = len(self.widths) if self.widths is not None else "?"
-        where = repr(self.blocks) if isinstance(self.blocks, str) else "declared paths"
+        where = repr(self.blocks) if isinstance(self.blocks, str) else _describe_paths(self.blocks)
         parts = [f"{self.kind} encoder: {depth} blocks at {where}", f"widths {_describe_widths(self)}"]
         if self.prefix_tokens is not None:
             parts.append(f"{self.prefix_tokens} prefix tokens")
@@ -113,7 +131,16 @@ class EncoderLayout:
         parts.append(f"image at {self.input_module!r}" if self.input_module else "image at the model's input")
         if self.norm is not None:
             parts.append(f"norm {self.norm!r}")
+        if self.token_order not in (None, "raster"):
+            parts.append(f"tokens in {self.token_order} order")
         return ", ".join(parts)
+
+
+def _describe_paths(paths: Any) -> str:
+    if not isinstance(paths, tuple) or not paths:
+        return "declared paths"
+    shown = [repr(p) for p in paths] if len(paths) <= 2 else [repr(paths[0]), "...", repr(paths[-1])]
+    return ", ".join(shown)
 
 
 def _describe_widths(layout: EncoderLayout) -> str:
@@ -126,6 +153,15 @@ def _describe_widths(layout: EncoderLayout) -> str:
 def _hf_config(model: nn.Module) -> Any | None:
     config = getattr(model, "config", None)
     return config if isinstance(getattr(config, "num_hidden_layers", None), int) else None
+
+
+def _hf_stage_config(model: nn.Module) -> Any | None:
+    """The config of a hierarchical Hugging Face model (a ``depths`` list: Swin, Swinv2, PvtV2, Hiera), or None."""
+    config = getattr(model, "config", None)
+    depths = getattr(config, "depths", None)
+    if isinstance(depths, (list, tuple)) and depths and all(map(positive_int, depths)):
+        return config
+    return None
 
 
 def _path_of(model: nn.Module, module: nn.Module) -> str | None:
@@ -153,9 +189,89 @@ def _declared_blocks(model: nn.Module, blocks: Any) -> list[nn.Module]:
     return found
 
 
+def _runs(module: nn.Module) -> bool:
+    """Whether calling ``module`` runs code of its own (``nn.ModuleList``/``ModuleDict`` have no forward)."""
+    return type(module).forward is not nn.Module.forward
+
+
+def _check_blocks_run(model: nn.Module, blocks: Sequence[nn.Module], where: Any, hint: Hint) -> None:
+    """Refuse blocks that are never called (a hook on them would never fire, and the capture would seem to miss
+    every forward), naming the modules inside them that run."""
+    idle = [i for i, block in enumerate(blocks) if not _runs(block)]
+    if not idle:
+        return
+    first = blocks[idle[0]]
+    path = _path_of(model, first) or f"block {idle[0]}"
+    inner = [name for name, m in first.named_children() if _runs(m)]
+    inside = f" (it holds {len(inner)} modules that do: {inner[:4]}{'...' if len(inner) > 4 else ''})" if inner else ""
+    container = where if isinstance(where, str) else "the declared blocks"
+    example = f"[stage[-1] for stage in model.{container}]" if isinstance(where, str) and where else "[...]"
+    raise ValueError(
+        f"block(s) {idle} of {type(model).__name__} ({path!r}, a {type(first).__name__}) are never called: a "
+        f"{type(first).__name__} has no forward of its own, so the model runs the modules inside it and a hook on "
+        f"it never fires{inside}; pass {hint('blocks')} the modules that run, e.g. the last block of each stage, "
+        f"{example}, or a list of their paths"
+    )
+
+
+def _hf_stages(model: nn.Module, config: Any) -> tuple[list[nn.Module], str | tuple[str, ...]] | None:
+    """The stages of a hierarchical HF model, as the modules that return each stage's own features."""
+    depths = list(config.depths)
+    for name, module in model.named_modules():
+        if not (isinstance(module, nn.ModuleList) and len(module) == len(depths) and all(map(_runs, module))):
+            continue
+        # a stage holds its config.depths[i] blocks (not the patch embeddings beside them: SegFormer)
+        if not all(
+            any(isinstance(c, nn.ModuleList) and len(c) == depth for c in stage.children())
+            for stage, depth in zip(module, depths, strict=True)
+        ):
+            continue
+        merged_at_end = all(
+            isinstance(getattr(stage, "blocks", None), nn.ModuleList)
+            and len(stage.blocks) > 0
+            and hasattr(stage, "downsample")
+            for stage in module
+        )
+        if not merged_at_end:
+            return list(module), name
+        # HF Swin/Swinv2: the stage returns its tokens after patch merging (half the grid, twice the width); its
+        # last block returns the stage's own features, what timm's Swin stages and the paper's maps are
+        paths = tuple(f"{name}.{i}.blocks.{len(stage.blocks) - 1}" for i, stage in enumerate(module))
+        return [stage.blocks[-1] for stage in module], paths
+    return None
+
+
+def _stage_ends(model: nn.Module, container: nn.Module) -> tuple[list[nn.Module], tuple[str, ...]] | None:
+    """The blocks that timm's ``feature_info`` names, when they are some of ``container`` at several reductions
+    (timm Hiera: one ``blocks`` list across stages of different widths and grids)."""
+    info = getattr(model, "feature_info", None)
+    if not isinstance(info, (list, tuple)) or not all(isinstance(e, dict) for e in info):
+        return None
+    members = {id(b) for b in container}
+    found, paths = [], []
+    for entry in info:
+        try:
+            module = model.get_submodule(str(entry.get("module", "")))
+        except AttributeError:
+            return None
+        if id(module) not in members:
+            return None
+        found.append(module)
+        paths.append(str(entry["module"]))
+    if len(found) < len(container) and len({e.get("reduction") for e in info}) > 1:
+        return found, tuple(paths)
+    return None
+
+
 def find_blocks(model: nn.Module, blocks: Any, hint: Hint) -> tuple[list[nn.Module], str, str | tuple[str, ...]]:
     """The encoder's blocks in execution order, the rule that found them, and where they are (see
     :attr:`EncoderLayout.blocks`)."""
+    found, kind, where = _find_blocks(model, blocks, hint)
+    _check_blocks_run(model, found, where, hint)
+    return found, kind, where
+
+
+def _find_blocks(model: nn.Module, blocks: Any, hint: Hint) -> tuple[list[nn.Module], str, str | tuple[str, ...]]:
     if blocks is not None:
         found = _declared_blocks(model, blocks)
         if isinstance(blocks, str):
@@ -166,6 +282,11 @@ def find_blocks(model: nn.Module, blocks: Any, hint: Hint) -> tuple[list[nn.Modu
             paths = tuple(_path_of(model, b) for b in found)
             path = paths if all(p is not None for p in paths) else f"<{len(found)} modules>"
         return found, "explicit", path
+    stage_config = _hf_stage_config(model)
+    if stage_config is not None:
+        stages = _hf_stages(model, stage_config)
+        if stages is not None:
+            return stages[0], "hierarchical", stages[1]
     config = _hf_config(model)
     if config is not None:
         depth = config.num_hidden_layers
@@ -178,6 +299,13 @@ def find_blocks(model: nn.Module, blocks: Any, hint: Hint) -> tuple[list[nn.Modu
         )
     container = getattr(model, "blocks", None)
     if isinstance(container, (nn.ModuleList, nn.Sequential)) and len(container) > 0:
+        ends = _stage_ends(model, container)
+        if ends is not None:
+            return ends[0], "hierarchical", ends[1]
+        if all(isinstance(b, nn.ModuleList) and len(b) > 0 for b in container):
+            # timm Twins: one list of blocks per stage, run one by one; a stage's last block gives its features
+            paths = tuple(f"blocks.{i}.{len(stage) - 1}" for i, stage in enumerate(container))
+            return [stage[-1] for stage in container], "hierarchical", paths
         kind = (
             "dinov3"
             if hasattr(model, "n_storage_tokens")
@@ -190,13 +318,15 @@ def find_blocks(model: nn.Module, blocks: Any, hint: Hint) -> tuple[list[nn.Modu
             return list(stages), "hierarchical", name
     raise ValueError(
         f"cannot find the blocks of {type(model).__name__}: expected a timm/dinov3 ViT (a `blocks` ModuleList), a "
-        "Hugging Face model (a ModuleList of config.num_hidden_layers layers) or a hierarchical encoder (a `layers` "
-        f"or `stages` ModuleList); pass {hint('blocks')} (a ModuleList, a list of modules, or a submodule path such "
-        "as 'encoder.layers')"
+        "Hugging Face model (a ModuleList of config.num_hidden_layers layers, or of len(config.depths) stages) or a "
+        f"hierarchical encoder (a `layers` or `stages` ModuleList); pass {hint('blocks')} (a ModuleList, a list of "
+        "modules, or a submodule path such as 'encoder.layers')"
     )
 
 
 def _find_prefix_tokens(model: nn.Module) -> int | None:
+    if _hf_stage_config(model) is not None:  # HF Swin, PvtV2, Hiera: patch tokens only
+        return 0
     value = getattr(model, "num_prefix_tokens", None)  # timm VisionTransformer / Eva
     if isinstance(value, int):
         return value
@@ -213,6 +343,8 @@ def _find_patch_size(model: nn.Module) -> tuple[int, int] | None:
     candidates = (
         getattr(getattr(model, "patch_embed", None), "patch_size", None),
         getattr(model, "patch_size", None),
+        getattr(model, "patch_stride", None),  # timm Hiera: the stride of its patch embedding (kernel 7)
+        getattr(getattr(model, "config", None), "patch_stride", None),  # HF Hiera
         getattr(getattr(model, "config", None), "patch_size", None),
     )
     for value in candidates:
@@ -260,6 +392,12 @@ def _find_block_widths(model: nn.Module, blocks: Sequence[nn.Module], stages: bo
             value = getattr(owner, name, None) if owner is not None else None
             if isinstance(value, (list, tuple)) and len(value) == len(blocks) and all(map(positive_int, value)):
                 return [w if w is not None else (int(v), prefix + name) for w, v in zip(widths, value, strict=True)]
+    config = _hf_stage_config(model)
+    if config is not None and positive_int(getattr(config, "embed_dim", None)):
+        # HF Swin/Swinv2/Hiera: stage i is embed_dim * multiplier^i wide (config.hidden_size is the last stage's)
+        factor = getattr(config, "embed_dim_multiplier", 2)
+        source = f"config.embed_dim * {factor:g}^i"
+        return [w if w is not None else (int(config.embed_dim * factor**i), source) for i, w in enumerate(widths)]
     if stages:
         names = {id(m): n for n, m in model.named_modules()}
         for i, block in enumerate(blocks):
@@ -268,6 +406,15 @@ def _find_block_widths(model: nn.Module, blocks: Sequence[nn.Module], stages: bo
                 if widths[i] is None and positive_int(value):
                     widths[i] = (int(value), f"{names.get(id(block), type(block).__name__)}.{name}")
     return widths
+
+
+def _find_token_order(model: nn.Module) -> str:
+    """``"mask-unit"`` for a model that rerolls its tokens to place them (timm Hiera; HF Hiera's encoder), else
+    ``"raster"``."""
+    for owner in (model, getattr(model, "encoder", None)):
+        if owner is not None and callable(getattr(owner, "reroll", None)):
+            return "mask-unit"
+    return "raster"
 
 
 def _find_module(model: nn.Module, names: Sequence[str]) -> str | None:
@@ -325,6 +472,9 @@ def discover(
     layout = declared.layout
     if layout not in (None, *LAYOUTS):
         raise ValueError(f"layout must be 'NCHW', 'NHWC' or None (detect), got {layout!r}")
+    order = declared.token_order
+    if order not in (None, *TOKEN_ORDERS):
+        raise ValueError(f"token_order must be 'raster', 'mask-unit' or None (detect), got {order!r}")
     model_format = getattr(model, "output_fmt", None)
     width = _find_width(model) if kind != "hierarchical" else None
     if declared.widths is not None:
@@ -350,5 +500,6 @@ def discover(
         layout=layout or (str(model_format) if model_format in LAYOUTS else None),
         input_module=entry,
         norm=norm,
+        token_order=order or _find_token_order(model),
     )
     return complete, tuple(blocks)

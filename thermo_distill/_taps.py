@@ -10,6 +10,7 @@ from typing import Any
 
 from torch import Tensor, nn
 
+from ._conversion import GridError
 from ._discovery import EncoderLayout, declare, discover, option_hint
 from ._pairing import pair_layers
 from ._runtime import compiled_before
@@ -130,8 +131,11 @@ class PairTaps:
             run()
         return self.teacher_tap.pop()
 
-    def student_maps(self, student_maps: Sequence[Any] | None, student_size: Any, rgb: Any) -> list[Tensor]:
-        """The student's maps: from ``student_maps`` (explicit path) or the hooks' captures (released here)."""
+    def student_maps(
+        self, student_maps: Sequence[Any] | None, student_size: Any, rgb: Any, maps_layout: str | None = None
+    ) -> list[Tensor]:
+        """The student's maps: from ``student_maps`` (explicit path; 4-D ones in ``maps_layout``, NCHW by default)
+        or the hooks' captures (released here)."""
         tap, pending = self.student_tap, self.student_tap.pending
         if student_maps is not None:
             if pending:
@@ -141,11 +145,20 @@ class PairTaps:
                     "since the last call; build the wrapper with capture=False for the explicit path (or leave out "
                     "student_maps= to use the captures)"
                 )
-            if student_size is None and isinstance(rgb, Tensor) and rgb.ndim == 4:
+            from_rgb = student_size is None and isinstance(rgb, Tensor) and rgb.ndim == 4
+            if from_rgb:
                 student_size = tuple(rgb.shape[-2:])
             try:
-                return tap.maps_from(student_maps, image_size=student_size)
+                return tap.maps_from(student_maps, image_size=student_size, layout=maps_layout)
             except (ValueError, TypeError) as error:
+                if from_rgb and isinstance(error, GridError):
+                    # the grid came from rgb's size, which is the student's only when both images have one size
+                    raise ValueError(
+                        f"student_maps: the tokens do not fit the grid of rgb's size {student_size[0]}x"
+                        f"{student_size[1]}, which was used because student_size= was not given: if the student's "
+                        "(thermal) image has another size than the RGB one, pass it, hs(rgb, student_maps=..., "
+                        f"student_size=(H, W)). Otherwise: {error}"
+                    ) from None
                 raise type(error)(f"student_maps: {error}") from None
         if not self.capture:
             raise RuntimeError(

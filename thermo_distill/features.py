@@ -340,12 +340,16 @@ class FeatureTap:
         converted = {p: self.converter.to_map(p, outputs[p], sizes) for p in set(self.layers)}
         return [converted[position] for position in self.layers]
 
-    def maps_from(self, outputs: Sequence[Any], image_size: int | tuple[int, int] | None = None) -> list[Tensor]:
+    def maps_from(
+        self, outputs: Sequence[Any], image_size: int | tuple[int, int] | None = None, *, layout: str | None = None
+    ) -> list[Tensor]:
         """The ``(B, C, H, W)`` maps of block outputs you extracted yourself, converted as :meth:`pop` converts the
-        captured ones (prefix tokens dropped, the grid, ``norm``, the layout): one entry per element of ``layers``,
-        in that order. Nothing is captured or released; the hooks need not be attached.
+        captured ones (prefix tokens dropped, the grid, ``norm``): one entry per element of ``layers``, in that
+        order. Nothing is captured or released; the hooks need not be attached.
 
-        Each entry may be a map ``(B, C, H, W)`` (``(B, H, W, C)`` under ``layout="NHWC"``), tokens
+        Each entry may be a map ``(B, C, H, W)`` (``(B, H, W, C)`` with ``layout="NHWC"``: the layout of the maps
+        passed, which is that of where they came from, not the blocks' ``encoder_layout.layout``: timm
+        ``forward_intermediates`` returns NCHW also for timm Swin, whose blocks are NHWC), tokens
         ``(B, P + H*W, C)`` with or without their ``P`` prefix tokens (Hugging Face ``output_hidden_states``,
         dinov3 ``get_intermediate_layers(..., reshape=False)``), or a block's tuple output. Tokens need
         ``image_size``, the ``(H, W)`` of the image the model ran on, for their grid.
@@ -360,7 +364,7 @@ class FeatureTap:
             >>> [tuple(m.shape) for m in tap.maps_from(tokens, image_size=(32, 64))]
             [(2, 32, 2, 4), (2, 32, 2, 4)]
         """
-        return self.converter.maps_from(self.layers, outputs, image_size)
+        return self.converter.maps_from(self.layers, outputs, image_size, layout)
 
     # ---------------------------------------------------------------------------------------------------------------
     def remove(self) -> None:

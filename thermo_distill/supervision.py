@@ -298,6 +298,7 @@ class HierarchicalSupervision(nn.Module):
         confidence: Tensor | None = None,
         student_maps: Sequence[Any] | None = None,
         student_size: int | tuple[int, int] | None = None,
+        maps_layout: str | None = None,
     ) -> SupervisionOutput:
         """Alignment loss of the student forwards since the last call (or of ``student_maps``) against the teacher
         on ``rgb``.
@@ -310,7 +311,10 @@ class HierarchicalSupervision(nn.Module):
                 ``get_intermediate_layers``): maps ``(B, C, H, W)`` or tokens ``(B, P + H*W, C)`` / ``(B, H*W, C)``.
                 The same projectors, resizing and loss as the hook path.
             student_size: the ``(H, W)`` of the student's input image, for the grid of tokens in ``student_maps``
-                (default: the size of ``rgb``).
+                (default: the size of ``rgb``; pass it when the thermal and RGB images differ in size).
+            maps_layout: ``"NCHW"`` (default) or ``"NHWC"``: the layout of the 4-D maps in ``student_maps``, that of
+                where they came from (timm ``forward_intermediates`` returns NCHW, also for timm Swin whose blocks
+                are NHWC; HF Hiera's ``reshaped_hidden_states`` are NHWC), never taken from the student's blocks.
 
         Raises:
             RuntimeError: no student forward with grad enabled since the last call (or the hooks were removed).
@@ -320,7 +324,7 @@ class HierarchicalSupervision(nn.Module):
         if self.removed:
             raise RuntimeError("HierarchicalSupervision was removed (hs.remove()); create a new one to train again")
         explicit, pending = student_maps is not None, self._taps.pending
-        student = self._taps.student_maps(student_maps, student_size, rgb)
+        student = self._taps.student_maps(student_maps, student_size, rgb, maps_layout)
         _check_rgb(rgb, student[0].shape[0], explicit, pending)
         self._range.observe(rgb, confidence)
         self._pairing.check_widths("student", student)
