@@ -57,6 +57,11 @@ def test_timm_hiera_tokens_are_refused_and_the_explicit_path_reads_forward_inter
     with pytest.raises(ValueError, match=r"block 0 of Hiera returned tokens in mask-unit order.*capture=False.*"
                        r"forward_intermediates\(x, indices=list\(hs.layers\)"):  # fmt: skip
         tap.pop()
+    # configured as the old errors asked (patch size, then strides): still refused, the order is the model's
+    with FeatureTap(model, patch_size=4, strides=[4, 8, 16, 32]) as configured, torch.no_grad():
+        model(x)
+        with pytest.raises(ValueError, match="mask-unit order"):
+            configured.pop()
     with torch.no_grad():
         own = model.forward_intermediates(x, indices=[0, 1, 2, 3], intermediates_only=True)
     for got, ref in zip(tap.maps_from(own), own, strict=True):  # NCHW maps in place: taken as they are

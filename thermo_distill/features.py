@@ -129,7 +129,8 @@ class FeatureTap:
 
     Detects timm ``VisionTransformer`` (incl. ``*_reg4_*``) and ``Eva`` (``vit_*_patch16_dinov3*``), Hugging Face
     ``Dinov2Model``/``Dinov2WithRegistersModel``/``DINOv3ViTModel``, facebookresearch/dinov3
-    ``DinoVisionTransformer``, and any module with a ``blocks`` ModuleList; ``DistributedDataParallel`` and
+    ``DinoVisionTransformer``, hierarchical encoders (timm Swin/ConvNeXt/Twins/Hiera, HF Swin/Swinv2/PvtV2/Hiera,
+    ``layers``/``stages`` of other code), and any module with a ``blocks`` ModuleList; ``DistributedDataParallel`` and
     ``torch.compile`` wrappers are unwrapped (the hooks go on the wrapped module, so calls through the wrapper are
     captured). See the module docstring for the rules. The tap is not an ``nn.Module``: it owns no parameters and
     never registers the model.
@@ -149,7 +150,8 @@ class FeatureTap:
         enabled: capture at all; ``False`` captures only inside ``with tap.capturing():``.
         max_pending: most forwards kept between two :meth:`pop` calls; the oldest is dropped (with a warning)
             beyond it.
-        layout: ``"NCHW"`` or ``"NHWC"``: the layout of 4-D block outputs (hierarchical encoders, CNN stages);
+        layout: ``"NCHW"`` or ``"NHWC"``: the layout of 4-D block outputs (hierarchical encoders, CNN stages; not of
+            the maps passed to :meth:`maps_from`, which take their own ``layout``);
             default: the model's ``output_fmt`` (timm Swin: NHWC), else read from each output's shape and the
             block's width (``feature_info``), else NCHW.
         strides: the grid of token outputs ``(B, N, C)`` whose grid is not the patch grid, as the stride of each
