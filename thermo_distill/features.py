@@ -129,7 +129,8 @@ class FeatureTap:
 
     Detects timm ``VisionTransformer`` (incl. ``*_reg4_*``) and ``Eva`` (``vit_*_patch16_dinov3*``), Hugging Face
     ``Dinov2Model``/``Dinov2WithRegistersModel``/``DINOv3ViTModel``, facebookresearch/dinov3
-    ``DinoVisionTransformer``, and any module with a ``blocks`` ModuleList; ``DistributedDataParallel`` and
+    ``DinoVisionTransformer``, hierarchical encoders (timm Swin/ConvNeXt/Twins/Hiera, HF Swin/Swinv2/PvtV2/Hiera,
+    ``layers``/``stages`` of other code), and any module with a ``blocks`` ModuleList; ``DistributedDataParallel`` and
     ``torch.compile`` wrappers are unwrapped (the hooks go on the wrapped module, so calls through the wrapper are
     captured). See the module docstring for the rules. The tap is not an ``nn.Module``: it owns no parameters and
     never registers the model.
@@ -149,7 +150,8 @@ class FeatureTap:
         enabled: capture at all; ``False`` captures only inside ``with tap.capturing():``.
         max_pending: most forwards kept between two :meth:`pop` calls; the oldest is dropped (with a warning)
             beyond it.
-        layout: ``"NCHW"`` or ``"NHWC"``: the layout of 4-D block outputs (hierarchical encoders, CNN stages);
+        layout: ``"NCHW"`` or ``"NHWC"``: the layout of 4-D block outputs (hierarchical encoders, CNN stages; not of
+            the maps passed to :meth:`maps_from`, which take their own ``layout``);
             default: the model's ``output_fmt`` (timm Swin: NHWC), else read from each output's shape and the
             block's width (``feature_info``), else NCHW.
         strides: the grid of token outputs ``(B, N, C)`` whose grid is not the patch grid, as the stride of each
@@ -340,12 +342,16 @@ class FeatureTap:
         converted = {p: self.converter.to_map(p, outputs[p], sizes) for p in set(self.layers)}
         return [converted[position] for position in self.layers]
 
-    def maps_from(self, outputs: Sequence[Any], image_size: int | tuple[int, int] | None = None) -> list[Tensor]:
+    def maps_from(
+        self, outputs: Sequence[Any], image_size: int | tuple[int, int] | None = None, *, layout: str | None = None
+    ) -> list[Tensor]:
         """The ``(B, C, H, W)`` maps of block outputs you extracted yourself, converted as :meth:`pop` converts the
-        captured ones (prefix tokens dropped, the grid, ``norm``, the layout): one entry per element of ``layers``,
-        in that order. Nothing is captured or released; the hooks need not be attached.
+        captured ones (prefix tokens dropped, the grid, ``norm``): one entry per element of ``layers``, in that
+        order. Nothing is captured or released; the hooks need not be attached.
 
-        Each entry may be a map ``(B, C, H, W)`` (``(B, H, W, C)`` under ``layout="NHWC"``), tokens
+        Each entry may be a map ``(B, C, H, W)`` (``(B, H, W, C)`` with ``layout="NHWC"``: the layout of the maps
+        passed, which is that of where they came from, not the blocks' ``encoder_layout.layout``: timm
+        ``forward_intermediates`` returns NCHW also for timm Swin, whose blocks are NHWC), tokens
         ``(B, P + H*W, C)`` with or without their ``P`` prefix tokens (Hugging Face ``output_hidden_states``,
         dinov3 ``get_intermediate_layers(..., reshape=False)``), or a block's tuple output. Tokens need
         ``image_size``, the ``(H, W)`` of the image the model ran on, for their grid.
@@ -360,7 +366,7 @@ class FeatureTap:
             >>> [tuple(m.shape) for m in tap.maps_from(tokens, image_size=(32, 64))]
             [(2, 32, 2, 4), (2, 32, 2, 4)]
         """
-        return self.converter.maps_from(self.layers, outputs, image_size)
+        return self.converter.maps_from(self.layers, outputs, image_size, layout)
 
     # ---------------------------------------------------------------------------------------------------------------
     def remove(self) -> None:
