@@ -233,29 +233,24 @@ def test_a_dark_batch_mid_training_gets_a_low_confidence(one_thread):
         hs.remove()
 
 
-@pytest.mark.parametrize(
-    "rgb_maker, message",
-    [
-        (lambda: torch.rand(2, 3, 32, 32), r"first 8 rgb batches all lie under 3% of max_value=255.*max_value=1.0"),
-        (
-            lambda: (torch.rand(2, 3, 32, 32) - 0.45) / 0.225,  # ImageNet-normalized, declared raw
-            r"first 8 rgb batches .* normalized already \(pass rgb_input='normalized'",
-        ),
-    ],
-    ids=["unit-range", "normalized"],
-)
-def test_a_wrong_declared_range_is_an_error_within_the_first_batches(one_thread, rgb_maker, message):
-    """Images in [0, 1] (or already normalized) with the default max_value=255 would give the teacher black images
-    and a confidence of ~0.002: refused after 8 such batches in a row, at the start of the run."""
+def test_a_wrong_declared_range_is_an_error_within_the_first_batches(one_thread):
+    """Images in [0, 1] with the default max_value=255 would give the teacher black images and a confidence of
+    ~0.002: refused after 8 such batches in a row, at the start of the run, their alignment terms withheld until
+    then (issue 25). An already normalized rgb declared raw is refused at its first batch since issue 25 (values
+    below 0 by more than a quarter of its peak: no overshoot of a dark frame goes there); before, after 8."""
     teacher, student = _tiny_vits()
     hs = td.HierarchicalSupervision(teacher, student)
     try:
         for _ in range(7):
             student(torch.randn(2, 3, 32, 32))
-            hs(rgb_maker())
+            with pytest.warns(UserWarning, match="alignment terms are withheld"):
+                assert hs(torch.rand(2, 3, 32, 32)).loss.item() == 0
         student(torch.randn(2, 3, 32, 32))
-        with pytest.raises(ValueError, match=message):
-            hs(rgb_maker())
+        with pytest.raises(ValueError, match=r"first 8 rgb batches all lie under 3% of max_value=255.*max_value=1.0"):
+            hs(torch.rand(2, 3, 32, 32))
+        student(torch.randn(2, 3, 32, 32))
+        with pytest.raises(ValueError, match=r"below 0 by more than a quarter .* rgb_input='normalized'"):
+            hs((torch.rand(2, 3, 32, 32) - 0.45) / 0.225)  # ImageNet-normalized, declared raw
     finally:
         hs.remove()
 

@@ -15,14 +15,17 @@ The wrapper only orchestrates; each job is a component of its own, where its rul
   were trained with), so the default path is right for real weights. A batch normalized beforehand (a data loader
   that does it in its workers) is declared with ``rgb_input="normalized"``. The confidence always comes from the
   unnormalized image;
-- the first-batches check of that declaration (``_range_check.RangeCheck``): data never stops a run: the declared
-  range is compared with the first batches only (until one of them settles it, at most a few calls), never with
-  one batch mid-training; afterwards nothing is inspected, values outside the range (resize overshoot) are clipped
-  for the confidence and a dark batch gets a low confidence;
+- the first-batches check of that declaration (``_range_check.RangeCheck``): once a batch has settled the
+  declaration no batch stops the run, and no alignment step trains on an unsettled one: the declared range is
+  compared with the first batches only (until one of them settles it, at most a few calls), never with one batch
+  mid-training; a batch that fits both the declaration and a common mistake (a dark frame or [0, 1] images) has its
+  alignment terms withheld (loss 0, a warning); afterwards nothing is inspected, values outside the range (resize
+  overshoot) are clipped for the confidence and a dark batch gets a low confidence;
 - the frozen teacher (``_teacher.FrozenTeacher``): ``requires_grad_(False)``, eval mode before every forward,
-  ``torch.no_grad()`` (not ``inference_mode``, whose tensors the loss could not save for backward), its dtype. It is
-  kept out of ``state_dict()`` and ``parameters()`` (checkpoints hold the student's training state, the teacher comes
-  from its own weights file) but follows ``.to()``/``.cuda()``/``.half()``;
+  ``torch.no_grad()`` (not ``inference_mode``, whose tensors the loss could not save for backward), its dtype, the
+  image sizes its patch embedding takes (said before it runs). It is kept out of ``state_dict()`` and
+  ``parameters()`` (checkpoints hold the student's training state, the teacher comes from its own weights file) but
+  follows ``.to()``/``.cuda()``/``.half()``; ``remove()`` gives back what freezing changed;
 - the capture of both encoders (``_taps.PairTaps``, on :class:`~thermo_distill.features.FeatureTap`): student hooks
   capture only forwards with grad enabled, never during the backward pass (activation-checkpoint recomputation), and
   teacher hooks only inside ``hs(...)``, so validation passes, visualizations and extra teacher runs never disturb
@@ -42,6 +45,7 @@ The wrapper only orchestrates; each job is a component of its own, where its rul
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -76,6 +80,13 @@ def _check_rgb(rgb: Any, batch: int, explicit: bool, pending: int) -> None:
         "concatenated in the same order (e.g. torch.cat([rgb_left, rgb_right])), and call hs(rgb) after "
         "every training forward (run extra passes under torch.no_grad(), or call hs.clear())"
     )
+
+
+def _withheld(out: SupervisionOutput) -> SupervisionOutput:
+    """``out`` with its alignment terms withheld: every term times 0, so the loss is 0 but keeps its graph (a
+    backward reaches the same parameters, as DDP needs) and a NaN still shows; the confidence is kept."""
+    zero = {name: getattr(out, name) * 0 for name in ("loss", "map_loss", "cos_loss", "kl_loss", "per_layer")}
+    return dataclasses.replace(out, **zero)
 
 
 class HierarchicalSupervision(nn.Module):
@@ -283,7 +294,8 @@ class HierarchicalSupervision(nn.Module):
 
     def train(self, mode: bool = True) -> HierarchicalSupervision:
         super().train(mode)
-        self._frozen.module.eval()
+        if not self._frozen.released:  # after remove() the teacher is the user's again
+            self._frozen.module.eval()
         return self
 
     def clear(self) -> None:
@@ -322,8 +334,12 @@ class HierarchicalSupervision(nn.Module):
         explicit, pending = student_maps is not None, self._taps.pending
         student = self._taps.student_maps(student_maps, student_size, rgb)
         _check_rgb(rgb, student[0].shape[0], explicit, pending)
-        self._range.observe(rgb, confidence)
+        # False: the declaration is unsettled and this call depends on it (see _range_check)
+        inert = self._input.statistics is None or self._input.rgb_input == "normalized"
+        inert = inert and (confidence is not None or self.loss_options["verification"] is None)
+        trains = self._range.observe(rgb, confidence, inert=inert)
         self._pairing.check_widths("student", student)
+        self._frozen.check_size(tuple(rgb.shape[-2:]))  # before the teacher runs: the sizes it takes, and how
         teacher = self._taps.teacher_maps(lambda: self._frozen.run(self.teacher_input(rgb)))
         self._pairing.check_widths("teacher", teacher)
         pairs_s, pairs_t = self._pairing.pair(student, teacher, self.projectors)
@@ -332,7 +348,8 @@ class HierarchicalSupervision(nn.Module):
         elif confidence is None:
             confidence = self.confidence_fn(self._input.unnormalized(rgb))
         # A given confidence's range was checked on the first calls; hierarchical_loss detaches and clamps it.
-        return hierarchical_loss(pairs_s, pairs_t, confidence=confidence, **self.loss_options)
+        out = hierarchical_loss(pairs_s, pairs_t, confidence=confidence, **self.loss_options)
+        return out if trains else _withheld(out)
 
     def teacher_input(self, rgb: Tensor) -> Tensor:
         """What the teacher receives for ``rgb``: ``(rgb / max_value - mean) / std`` with ``teacher_normalization``
@@ -357,10 +374,16 @@ class HierarchicalSupervision(nn.Module):
 
     # ---------------------------------------------------------------------------------------------------------------
     def remove(self) -> None:
-        """Take every hook off student and teacher; the student is exactly as it was before the wrapper."""
+        """Take every hook off student and teacher; the student is exactly as it was before the wrapper, and the
+        teacher is given back as it was given: each parameter's ``requires_grad``, each module's train/eval mode
+        and, when ``teacher_dtype`` cast it, its dtype (a warning says when that cast rounded its weights). Moves by
+        ``hs.to(...)`` stay."""
         taps = self.__dict__.get("_taps")
         if taps is not None:
             taps.remove()
+        frozen = self.__dict__.get("_frozen")
+        if frozen is not None:
+            frozen.release()
 
     def __enter__(self) -> HierarchicalSupervision:
         return self
