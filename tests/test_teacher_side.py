@@ -59,9 +59,9 @@ def test_int32_holding_8_bit_values_under_max_value_65535_is_judged_by_its_value
     hs = HierarchicalSupervision(teacher, student, max_value=65535)
     frame = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.int32)
     for _ in range(7):
-        with pytest.warns(UserWarning, match=r"under 3% of max_value=65535.*alignment terms are withheld"):
+        with pytest.warns(UserWarning, match=r"under 3% of max_value=65535.*8-bit images \(pass max_value=255\)"):
             assert run(hs, student, frame).loss.item() == 0
-    with pytest.raises(ValueError, match=r"first 8 rgb batches all lie under 3% of max_value=65535"):
+    with pytest.raises(ValueError, match=r"first 8 rgb batches all lie under 3% of max_value=65535.*look like 8-bit"):
         run(hs, student, frame)
     hs.remove()
     hs = HierarchicalSupervision(teacher, student)  # the same int32 values as 0..255: settled by their values

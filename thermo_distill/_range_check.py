@@ -172,11 +172,14 @@ class RangeCheck:
                 "As declared the teacher would see near-black inputs and the confidence would be ~0",
                 seen,
             )
-        could_be = (
-            "images in [0, 1] (pass max_value=1.0)"
-            if low >= -OUT_OF_RANGE
-            else "images normalized already (pass rgb_input='normalized' with their teacher_normalization)"
-        )
+        if low < -OUT_OF_RANGE:
+            could_be = "images normalized already (pass rgb_input='normalized' with their teacher_normalization)"
+        elif high <= 1 + OUT_OF_RANGE and rgb.is_floating_point():
+            could_be = "images in [0, 1] (pass max_value=1.0)"
+        elif high <= (1 + OUT_OF_RANGE) * LEVELS < top:
+            could_be = "8-bit images (pass max_value=255)"
+        else:
+            could_be = "images in a smaller range than declared (pass their white level as max_value)"
         return Verdict("unsettled", f"under {NEAR_BLACK:.0%} of max_value={top:g}", seen, could_be)
 
     def _judge_normalized(self, rgb: Tensor) -> Verdict:

@@ -74,8 +74,8 @@ class FrozenTeacher:
                     f"the teacher ({type(self.module).__name__}) takes images of exactly {wanted[0]}x{wanted[1]} "
                     f"(its patch_embed.strict_img_size), got rgb of {height}x{width}: resize the RGB for the teacher, "
                     f"e.g. rgb = torch.nn.functional.interpolate(rgb, size={wanted}, mode='bilinear', "
-                    "antialias=True) (the confidence is unchanged by it, and teacher maps are resized to the student "
-                    "grid anyway), or build the teacher with dynamic_img_size=True"
+                    "antialias=True); the thermal image may keep its size (teacher maps are resized to the student "
+                    "grid), or build the teacher with dynamic_img_size=True"
                 )
             return
         if getattr(embed, "dynamic_img_pad", False):
