@@ -327,7 +327,11 @@ class HierarchicalSupervision(nn.Module):
         Raises:
             RuntimeError: no student forward with grad enabled since the last call (or the hooks were removed).
             ValueError: ``rgb`` does not match the captured batch or the declared range, or a map shape or width
-                does not match what the wrapper was built for.
+                does not match what the wrapper was built for, or the teacher's patch embedding refuses its size.
+
+        Warns:
+            UserWarning: on the first calls, a batch that does not settle the declared input (a dark raw batch, a
+            grey normalized one): its alignment terms are withheld (every term 0, still differentiable).
         """
         if self.removed:
             raise RuntimeError("HierarchicalSupervision was removed (hs.remove()); create a new one to train again")
