@@ -4,6 +4,7 @@ last ``pop()``, one record a forward, and the checks that refuse a record whose 
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -37,8 +38,19 @@ class Capture:
     hooked block's output by reference and its tensors' versions, blocks run twice), started when the image enters
     the patch embedding. Knows nothing of maps: the tap converts the records that :meth:`check` passes."""
 
-    def __init__(self, model_name: str, layers: tuple[int, ...], max_pending: int, grad_only: bool, enabled: bool):
+    def __init__(
+        self,
+        model_name: str,
+        layers: tuple[int, ...],
+        max_pending: int,
+        grad_only: bool,
+        enabled: bool,
+        at_capture: Callable[[Any], Any] | None = None,
+    ):
+        # at_capture: what must be computed from a block's output while the forward runs (the final norm, whose
+        # FSDP2-sharded parameters are whole only then), kept beside the output as record["computed"]
         self.model_name, self.layers, self.max_pending = model_name, layers, max_pending
+        self.at_capture = at_capture
         self.grad_only, self.enabled = grad_only, enabled
         self.records: list[dict] = []
         self.current: dict | None = None
@@ -66,7 +78,7 @@ class Capture:
             # The embedding runs once per crop before any block (dinov3 multi-crop lists): same forward.
             current["sizes"].extend(sizes)
             return
-        current = {"sizes": list(sizes), "outputs": {}, "versions": {}, "repeated": []}
+        current = {"sizes": list(sizes), "outputs": {}, "versions": {}, "repeated": [], "computed": {}}
         if len(self.records) >= self.max_pending:
             self.records.pop(0)
             self.dropped += 1
@@ -111,6 +123,8 @@ class Capture:
         current["outputs"][position] = output
         if not is_compiling():
             current["versions"][position] = [t._version for t in _tensors_of(output)]
+        if self.at_capture is not None:
+            current["computed"][position] = self.at_capture(output)
 
     def check(self, number: int, record: dict) -> None:
         """Refuse a record whose maps would be wrong: a block run twice, a block missing, an output changed in place."""

@@ -6,7 +6,8 @@ What a block may return and how it is read:
 - tokens ``(B, P + H*W, C)``: the ``P`` prefix tokens (class, registers) are dropped and the patch tokens reshaped in
   raster order on the grid of the image size (floor, then ceil for dynamically padded inputs) and the patch size;
   for hierarchical encoders the strides ``patch * 2^k`` of stages that halve their grid, or the declared
-  ``strides``; with ``norm``, the model's final norm is applied to the patch tokens first;
+  ``strides``; with ``norm``, the model's final norm is applied to the patch tokens first (on the hook path inside
+  the forward, by :meth:`MapConverter.normed`, where an FSDP2-sharded owner has gathered its parameters whole);
 - a 4-D map ``(B, C, H, W)``, or ``(B, H, W, C)`` by the layout's channel order or, without one, by the shape
   against the block's width; permuted to NCHW (a view);
 - a tuple: its first element (older transformers layers), with the grid the block states when its next two
@@ -25,6 +26,7 @@ from torch import Tensor, nn
 
 from ._checks import int_pair, positive_int
 from ._discovery import EncoderLayout, Hint
+from ._distributed import is_sharded
 from .functional import tokens_to_map
 
 __all__ = ["MapConverter"]
@@ -68,8 +70,28 @@ class MapConverter:
             for position, output in zip(layers, outputs, strict=True)
         ]
 
-    def to_map(self, position: int, output: Any, sizes: list[tuple[int, int]], explicit: bool = False) -> Tensor:
-        """The map of block ``position``'s ``output`` for images of ``sizes`` (one per crop; the last for one)."""
+    def normed(self, output: Any) -> Any:
+        """``output`` (a block's, as it returned it) with the final norm applied to its tokens ``(B, N, C)``: all of
+        them, prefix included, which for the per-token norms of ViTs (LayerNorm, RMSNorm) gives the patch tokens
+        exactly what norming them alone gives. Called by the tap's block hook, inside the model's forward: there an
+        FSDP2 owner of the norm has its parameters whole whatever its ``reshard_after_forward`` (after the forward
+        they are shards, DTensors, and the norm fails with "mixed torch.Tensor and DTensor"). Maps (4-D) are
+        left as they are (:meth:`to_map` refuses them with ``norm``)."""
+        if self.norm is None:
+            return output
+        if isinstance(output, Tensor):
+            return self.norm(output) if output.ndim == 3 else output
+        if isinstance(output, list):
+            return [self.normed(t) for t in output]
+        if isinstance(output, tuple) and output and isinstance(output[0], Tensor):
+            return (self.normed(output[0]), *output[1:])
+        return output  # to_map says what it cannot read
+
+    def to_map(
+        self, position: int, output: Any, sizes: list[tuple[int, int]], explicit: bool = False, normed: bool = False
+    ) -> Tensor:
+        """The map of block ``position``'s ``output`` for images of ``sizes`` (one per crop; the last for one);
+        ``normed``: the final norm was applied already (:meth:`normed`)."""
         stated = None
         if isinstance(output, list):  # dinov3 list path: one tensor per crop
             crops = output
@@ -92,7 +114,8 @@ class MapConverter:
                 "first element is the hidden states, or a list of tensors"
             )
         maps = [
-            self._tensor_to_map(position, t, size, stated, explicit) for t, size in zip(crops, crop_sizes, strict=True)
+            self._tensor_to_map(position, t, size, stated, explicit, normed)
+            for t, size in zip(crops, crop_sizes, strict=True)
         ]
         if len(maps) == 1:
             return maps[0]
@@ -104,7 +127,13 @@ class MapConverter:
         return torch.cat(maps)
 
     def _tensor_to_map(
-        self, position: int, tokens: Tensor, size: tuple[int, int] | None, stated: tuple[int, int] | None, explicit
+        self,
+        position: int,
+        tokens: Tensor,
+        size: tuple[int, int] | None,
+        stated: tuple[int, int] | None,
+        explicit: bool,
+        normed: bool = False,
     ) -> Tensor:
         if tokens.ndim == 4:
             if self.norm is not None:
@@ -128,7 +157,15 @@ class MapConverter:
                     f"pass {self.hint('patch_size')}"
                 )
             grid, prefix = self._grid(position, tokens.shape[1], size, explicit)
-        if self.norm is not None:
+        if self.norm is not None and not normed:
+            if is_sharded(self.norm):
+                raise ValueError(
+                    f"norm=True (token_norm=True): the final norm of {self.model_name} holds FSDP2-sharded parameters "
+                    "(DTensors) outside its forward, so the tokens of block "
+                    f"{position} passed here cannot be normed; pass them normed already (timm "
+                    "forward_intermediates(norm=True), dinov3 get_intermediate_layers(norm=True)) to a wrapper built "
+                    "with token_norm=False, or let the hooks capture them (they apply the norm inside the forward)"
+                )
             tokens = self.norm(tokens[:, prefix:])
             prefix = 0
         return tokens_to_map(tokens, grid, prefix_tokens=prefix)

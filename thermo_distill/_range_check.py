@@ -6,6 +6,11 @@ The rules: a batch clearly in range settles the declaration for good (nothing is
 resize overshoot explains are an error at once, naming the argument that fixes it; a near-black batch settles
 nothing, and only ``CALLS`` of them in a row at the start are taken for a wrong declaration. A ``confidence=``
 given on those first calls is compared with [0, 1].
+
+Under a process group every rank takes the same decision, the one a single process would take on the global batch:
+the bounds it judges are all-reduced over the ranks (``_distributed.global_bounds``, only on these first calls), so
+either every rank goes on or every rank raises the same message (a rank raising alone would leave the others waiting
+in the next collective until its timeout).
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ._distributed import global_bounds
 from ._runtime import has_data
 from ._teacher_input import TeacherInput
 
@@ -29,10 +35,11 @@ OUT_OF_RANGE = 0.25
 
 
 def _bounds(x: Tensor) -> tuple[float, float]:
-    """``min(x), max(x)`` read to the host (float32, float64 for float64 ``x``)."""
+    """``min(x), max(x)`` over the global batch (every rank's ``x`` under a process group) read to the host
+    (float32, float64 for float64 ``x``): every decision below is taken on these, so it is the same on every rank."""
     x = x.detach()
     low, high = (float(v) for v in torch.stack(torch.aminmax(x if x.dtype == torch.float64 else x.float())).tolist())
-    return low, high
+    return global_bounds(low, high, x)
 
 
 class RangeCheck:
@@ -100,7 +107,7 @@ class RangeCheck:
                     f"[{low:.4g}, {high:.4g}] instead of [0, 1]: pass the raw image with rgb_input='raw' and its "
                     "max_value, or the statistics it was normalized with"
                 )
-            if bool((rgb.detach() < 0).any()):
+            if _bounds(rgb)[0] < 0:
                 self.calls_left = 0  # darker than the mean somewhere, as normalized images are: settled
                 return
             unit_hint = "raw images in [0, 1], not normalized (pass rgb_input='raw', max_value=1.0)"

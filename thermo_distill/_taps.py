@@ -130,6 +130,34 @@ class PairTaps:
             run()
         return self.teacher_tap.pop()
 
+    def given_teacher_maps(self, teacher_maps: Sequence[Any], rgb: Tensor, batch: int) -> list[Tensor]:
+        """Teacher maps the user computed (``hs(rgb, teacher_maps=...)``) converted by the teacher tap, on the grid of
+        ``rgb``'s size (the teacher's input size), detached; their dtype and batch checked."""
+        if isinstance(teacher_maps, Tensor) or not isinstance(teacher_maps, Sequence):
+            raise TypeError(
+                f"teacher_maps must be a sequence of tensors, one per entry of hs.teacher_layers "
+                f"{list(self.teacher_tap.layers)}, got {type(teacher_maps).__name__}"
+            )
+        for index, value in enumerate(teacher_maps):
+            tensors = value if isinstance(value, (list, tuple)) else [value]
+            for t in tensors:
+                if isinstance(t, Tensor) and not t.is_floating_point():
+                    raise ValueError(
+                        f"teacher_maps[{index}] has dtype {t.dtype}; teacher maps must be floating point (the "
+                        "teacher's block outputs or features, e.g. torch.float32 or torch.bfloat16)"
+                    )
+        try:
+            maps = self.teacher_tap.maps_from(teacher_maps, image_size=tuple(rgb.shape[-2:]))
+        except (ValueError, TypeError) as error:
+            raise type(error)(f"teacher_maps: {error}") from None
+        for index, m in enumerate(maps):
+            if m.shape[0] != batch:
+                raise ValueError(
+                    f"teacher_maps[{index}] has batch {m.shape[0]} but rgb and the student maps have batch {batch}; "
+                    "pass the teacher's outputs on exactly these RGB images, in the same order"
+                )
+        return [m.detach() for m in maps]
+
     def student_maps(self, student_maps: Sequence[Any] | None, student_size: Any, rgb: Any) -> list[Tensor]:
         """The student's maps: from ``student_maps`` (explicit path) or the hooks' captures (released here)."""
         tap, pending = self.student_tap, self.student_tap.pending

@@ -143,7 +143,9 @@ class FeatureTap:
         prefix_tokens: number of class/register tokens in front of the patch tokens (default: from the model).
         patch_size: int or (h, w) (default: from the model).
         norm: apply the model's final norm (``norm``/``layernorm``) to each captured layer, as DINOv3's
-            ``get_intermediate_layers`` does by default; ``False`` gives the raw block outputs.
+            ``get_intermediate_layers`` does by default; ``False`` gives the raw block outputs. The hooks apply it
+            inside the forward (so an FSDP2-sharded model's norm has its parameters whole, whatever its
+            ``reshard_after_forward``).
         grad_only: capture only forwards run with grad enabled (nothing under ``torch.no_grad()`` or
             ``torch.inference_mode()``).
         enabled: capture at all; ``False`` captures only inside ``with tap.capturing():``.
@@ -225,8 +227,9 @@ class FeatureTap:
             type(self.model).__name__, self.encoder_layout, norm_module, option_hint(options_name), type(entry).__name__
         )
         self._capture = Capture(
-            type(self.model).__name__, self.layers, max_pending, grad_only=bool(grad_only), enabled=bool(enabled)
-        )
+            type(self.model).__name__, self.layers, max_pending, grad_only=bool(grad_only), enabled=bool(enabled),
+            at_capture=self.converter.normed if self.norm else None,
+        )  # fmt: skip
         self._handles: list[Any] = []
         if not attach:
             return
@@ -336,8 +339,11 @@ class FeatureTap:
         return maps
 
     def _record_maps(self, record: dict) -> list[Tensor]:
-        outputs, sizes = record["outputs"], record["sizes"]
-        converted = {p: self.converter.to_map(p, outputs[p], sizes) for p in set(self.layers)}
+        # with norm, the outputs normed inside the forward (where an FSDP2 owner's parameters are whole)
+        outputs, sizes, normed = record["outputs"], record["sizes"], self.norm
+        if normed:
+            outputs = record["computed"]
+        converted = {p: self.converter.to_map(p, outputs[p], sizes, normed=normed) for p in set(self.layers)}
         return [converted[position] for position in self.layers]
 
     def maps_from(self, outputs: Sequence[Any], image_size: int | tuple[int, int] | None = None) -> list[Tensor]:

@@ -107,7 +107,13 @@ class HierarchicalSupervision(nn.Module):
       order; ``rgb`` must hold the matching RGB images in the same order.
     - the explicit path: ``hs(rgb, student_maps=maps)`` takes maps you extracted (timm ``forward_intermediates``,
       HF ``output_hidden_states``, dinov3 ``get_intermediate_layers``) instead of the hooks, with the same loss;
-      build with ``capture=False`` for students the hooks cannot reach (fullgraph compile, FSDP2, exported models).
+      build with ``capture=False`` for students the hooks cannot reach (fullgraph compile, exported models).
+      ``teacher_maps=`` likewise takes teacher maps you computed (the teacher is not run then).
+    - processes: a DDP or FSDP2 (``fully_shard``) student works on the hook path as on the explicit one, and so does
+      an FSDP2-sharded teacher (per block + root, ``reshard_after_forward=True``; ``token_norm`` included: the norm
+      is applied inside the forward). Under a process group the first-batches range check and
+      ``contrast_norm="batch"`` are taken over the global batch (every rank the same decision), so ``hs(...)`` is a
+      collective then: every rank calls it, as every rank runs the training step.
 
     Args:
         teacher: frozen RGB encoder (timm ViT/Eva, HF Dinov2/DINOv3ViT, dinov3 ``DinoVisionTransformer``...).
@@ -128,7 +134,8 @@ class HierarchicalSupervision(nn.Module):
             once (halving its memory; it is frozen, so nothing is lost for training) and its input too; the losses
             are still computed in float32. ``None``: the teacher's own dtype.
         capture: hook the student (default). ``False``: no student hooks; every call takes ``student_maps=``.
-        contrast_norm: ``contrast_norm`` of :class:`~thermo_distill.verification.LuminanceConfidence`.
+        contrast_norm: ``contrast_norm`` of :class:`~thermo_distill.verification.LuminanceConfidence`
+            (``"batch"``: over the global batch under a process group).
         student_width, teacher_width: channel counts (an int, or one per layer) when they cannot be read from the
             models, or are read wrongly (the error at the first call says which to pass).
         student_options, teacher_options: ``blocks``/``prefix_tokens``/``patch_size``/``max_pending``/``layout``/
@@ -298,6 +305,7 @@ class HierarchicalSupervision(nn.Module):
         confidence: Tensor | None = None,
         student_maps: Sequence[Any] | None = None,
         student_size: int | tuple[int, int] | None = None,
+        teacher_maps: Sequence[Any] | None = None,
     ) -> SupervisionOutput:
         """Alignment loss of the student forwards since the last call (or of ``student_maps``) against the teacher
         on ``rgb``.
@@ -311,11 +319,17 @@ class HierarchicalSupervision(nn.Module):
                 The same projectors, resizing and loss as the hook path.
             student_size: the ``(H, W)`` of the student's input image, for the grid of tokens in ``student_maps``
                 (default: the size of ``rgb``).
+            teacher_maps: the teacher's outputs of ``hs.teacher_layers``, computed by you (its own intermediates, a
+                broadcast from the ranks that hold a sharded teacher, a cache of features of fixed views): one per
+                layer in that order, maps ``(B, C, H, W)`` or tokens on the grid of ``rgb``'s size, converted and
+                checked as ``student_maps`` are (count, grid, widths, batch; a floating dtype). The teacher is not
+                run then; ``rgb`` still gives the confidence (and is checked as declared). They are detached: the
+                teacher is frozen. With ``token_norm=True``, tokens given here get the teacher's final norm.
 
         Raises:
             RuntimeError: no student forward with grad enabled since the last call (or the hooks were removed).
-            ValueError: ``rgb`` does not match the captured batch or the declared range, or a map shape or width
-                does not match what the wrapper was built for.
+            ValueError: ``rgb`` does not match the captured batch or the declared range, or a map shape, width
+                or dtype (of ``student_maps``/``teacher_maps``) does not match what the wrapper was built for.
         """
         if self.removed:
             raise RuntimeError("HierarchicalSupervision was removed (hs.remove()); create a new one to train again")
@@ -324,7 +338,10 @@ class HierarchicalSupervision(nn.Module):
         _check_rgb(rgb, student[0].shape[0], explicit, pending)
         self._range.observe(rgb, confidence)
         self._pairing.check_widths("student", student)
-        teacher = self._taps.teacher_maps(lambda: self._frozen.run(self.teacher_input(rgb)))
+        if teacher_maps is None:
+            teacher = self._taps.teacher_maps(lambda: self._frozen.run(self.teacher_input(rgb)))
+        else:
+            teacher = self._taps.given_teacher_maps(teacher_maps, rgb, student[0].shape[0])
         self._pairing.check_widths("teacher", teacher)
         pairs_s, pairs_t = self._pairing.pair(student, teacher, self.projectors)
         if self.loss_options["verification"] is None:

@@ -3,10 +3,13 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import Tensor, nn
 
 from ._checks import CONTRAST_NORMS, check_choice, check_max_value
+from ._distributed import WORLD, check_group, global_extremum
 from ._numerics import full_precision, safe_divide
 
 __all__ = ["LuminanceConfidence", "luminance_confidence"]
@@ -20,7 +23,9 @@ _MAX_STD_UNIT_INTERVAL = 0.5
 _MIN_INTEGER_WHITE = 2.0
 
 
-def luminance_confidence(rgb: Tensor, *, max_value: float = 255.0, contrast_norm: str = "max") -> Tensor:
+def luminance_confidence(
+    rgb: Tensor, *, max_value: float = 255.0, contrast_norm: str = "max", group: Any = WORLD
+) -> Tensor:
     r"""Brightness-contrast confidence of RGB images, paper Eq. 8-11, in [0, 1].
 
     ``Y = 0.2126 R + 0.7152 G + 0.0722 B`` on ``rgb / max_value``; ``C_BT = mean(Y)``; ``C_CT = std(Y)``
@@ -28,8 +33,12 @@ def luminance_confidence(rgb: Tensor, *, max_value: float = 255.0, contrast_norm
 
     - ``"max"`` (default): divide by 0.5, the largest standard deviation values in [0, 1] can have; per image, so an
       image's confidence does not depend on the rest of its batch;
-    - ``"batch"``: min-max over the batch (a batch whose contrasts are all equal, e.g. B = 1, maps them to 0);
-    - ``"none"``: the raw standard deviation (in [0, 0.5]).
+    - ``"batch"``: min-max over the batch (a batch whose contrasts are all equal, e.g. B = 1, maps them to 0).
+      Under an initialized process group the batch is the *global* one (every rank's images): the min and max are
+      all-reduced over ``group``, so a rank's confidences are those one process would give on the whole batch
+      (gradients, for an ``rgb`` that requires them, reach the rank holding the extremum). Every rank of the group
+      must then call it (as every rank runs the training step); ``group=None`` scores this process's batch alone;
+        - ``"none"``: the raw standard deviation (in [0, 0.5]).
 
     A black image gives 0, a white one 0.5, a half-black half-white one 0.75.
 
@@ -44,6 +53,8 @@ def luminance_confidence(rgb: Tensor, *, max_value: float = 255.0, contrast_norm
         rgb: images with values in ``[0, max_value]`` (not mean/std normalized); integer dtypes are accepted.
         max_value: the white level (255 for 8-bit images, 1 for images already in [0, 1]).
         contrast_norm: ``"max"`` | ``"batch"`` | ``"none"``.
+        group: what ``"batch"`` spans: ``"world"`` (default: the default process group when one is initialized,
+            else this batch), a ``torch.distributed.ProcessGroup``, or ``None`` (this process's batch alone).
 
     Shape:
         - rgb: :math:`(B, 3, H, W)`.
@@ -62,6 +73,7 @@ def luminance_confidence(rgb: Tensor, *, max_value: float = 255.0, contrast_norm
         raise ValueError(f"rgb must have shape (B, 3, H, W), got {tuple(rgb.shape)}")
     check_max_value(max_value)
     check_choice(contrast_norm, CONTRAST_NORMS, "contrast_norm")
+    check_group(group)
     if rgb.numel() == 0:
         raise ValueError(f"rgb must be non-empty, got shape {tuple(rgb.shape)}")
     if not rgb.is_floating_point() and max_value < _MIN_INTEGER_WHITE:
@@ -81,7 +93,9 @@ def luminance_confidence(rgb: Tensor, *, max_value: float = 255.0, contrast_norm
         if contrast_norm == "max":
             contrast = contrast / _MAX_STD_UNIT_INTERVAL
         elif contrast_norm == "batch":
-            low_c, high_c = contrast.min(), contrast.max()
+            # over the global batch under a process group: per rank, the min-max would depend on the split
+            low_c = global_extremum(contrast, largest=False, group=group)
+            high_c = global_extremum(contrast, largest=True, group=group)
             contrast = safe_divide(contrast - low_c, high_c - low_c)
         return ((brightness + contrast) / 2).clamp(0.0, 1.0)  # [0, 1] also after rounding
 
@@ -94,6 +108,8 @@ class LuminanceConfidence(nn.Module):
     Args:
         max_value: white level of the input (255 for 8-bit images, 1.0 for [0, 1] images).
         contrast_norm: ``"max"`` | ``"batch"`` | ``"none"``.
+        group: what ``"batch"`` spans under a process group (``"world"``, a ``ProcessGroup`` or ``None``), as
+            :func:`luminance_confidence`'s.
 
     Shape:
         - rgb: :math:`(B, 3, H, W)` raw intensities (not mean/std normalized).
@@ -104,14 +120,17 @@ class LuminanceConfidence(nn.Module):
         tensor([0., 0.])
     """
 
-    def __init__(self, max_value: float = 255.0, contrast_norm: str = "max") -> None:
+    def __init__(self, max_value: float = 255.0, contrast_norm: str = "max", *, group: Any = WORLD) -> None:
         super().__init__()
         check_choice(contrast_norm, CONTRAST_NORMS, "contrast_norm")
         check_max_value(max_value)
-        self.max_value, self.contrast_norm = float(max_value), contrast_norm
+        check_group(group)
+        self.max_value, self.contrast_norm, self.group = float(max_value), contrast_norm, group
 
     def forward(self, rgb: Tensor) -> Tensor:
-        return luminance_confidence(rgb, max_value=self.max_value, contrast_norm=self.contrast_norm)
+        # modules pickled before ``group`` existed: the default
+        group = self.__dict__.get("group", WORLD)
+        return luminance_confidence(rgb, max_value=self.max_value, contrast_norm=self.contrast_norm, group=group)
 
     def extra_repr(self) -> str:
         return f"max_value={self.max_value}, contrast_norm={self.contrast_norm!r}"
