@@ -37,13 +37,16 @@ Usage::
     python benchmarks/bench_step.py --device cuda --repeats 20
     python benchmarks/bench_step.py --no-compile --threads 1         # a shared CPU (docs/benchmarks.md's run)
     python benchmarks/bench_step.py --modes mono --compile-backend aot_eager --repeats 1
+    torchrun --nproc_per_node=8 benchmarks/bench_step.py --no-compile --teacher-dtype bfloat16 --shard-teacher
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import os
 import statistics
+import sys
 import tempfile
 import time
 from typing import Any
@@ -64,10 +67,11 @@ MAX_DISP = {"ms2": 192, "small": 32}
 REFERENCE = ("plain", "eager", "fp32")
 
 
-def run_args(size: str, mode: str, teacher_dtype: str) -> argparse.Namespace:
-    """The resolved flags of a train_ms2 run of this size and mode (its batch size is the paper's)."""
+def run_args(size: str, mode: str, teacher_dtype: str, extra: list[str] | None = None) -> argparse.Namespace:
+    """The resolved flags of a train_ms2 run of this size and mode (its batch size is the paper's); ``extra``: more
+    train_ms2 flags (--teacher-backbone, --shard-teacher)."""
     with tempfile.TemporaryDirectory() as root:  # --data-root must exist; nothing is read from it
-        argv = ["--data-root", root, "--mode", mode, *SIZES[size], "--max-disp", str(MAX_DISP[size])]
+        argv = ["--data-root", root, "--mode", mode, *SIZES[size], "--max-disp", str(MAX_DISP[size]), *(extra or [])]
         return cli.resolve_args(cli.build_parser().parse_args([*argv, "--teacher-dtype", teacher_dtype]))
 
 
@@ -93,6 +97,7 @@ def tensor_bytes(tensors: Any) -> int:
     seen: dict[int, int] = {}
     for t in tensors:
         if isinstance(t, torch.Tensor):
+            t = t.to_local() if hasattr(t, "to_local") else t  # an FSDP2 shard (DTensor): what this rank holds
             seen[t.untyped_storage().data_ptr()] = t.untyped_storage().nbytes()
     return sum(seen.values())
 
@@ -129,6 +134,8 @@ def build_variants(
     student_plain = build.build_student(args).to(device)
     student_hs = copy.deepcopy(student_plain)
     teacher = build.build_teacher(args, student_hs.config).to(device)
+    if args.shard_teacher:  # under torchrun: FSDP2 over the ranks, as train_ms2.py --shard-teacher
+        teacher = build.shard_teacher(args, teacher, device)
     hs = build.build_supervision(args, teacher, student_hs).to(device)
     nets = {"plain": build.TrainNet(student_plain, None, stereo), "rgbhs": build.TrainNet(student_hs, hs, stereo)}
     held = {"plain": list(student_plain.parameters()), "rgbhs": [*nets["rgbhs"].parameters(), *teacher.parameters()]}
@@ -263,10 +270,26 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_argument("--precisions", nargs="+", choices=("fp32", "bf16"), default=["fp32", "bf16"], help="[fp32 bf16]")
     p.add_argument("--teacher-dtype", choices=("float32", "bfloat16", "float16"), default="float32", help="[float32]")
+    p.add_argument("--teacher-backbone", default=None, help="timm teacher, e.g. vit_7b_patch16_dinov3 [the student's]")
+    p.add_argument(
+        "--shard-teacher",
+        action="store_true",
+        help="under torchrun: the teacher sharded over the ranks with FSDP2 (train_ms2.py --shard-teacher); every rank "
+        "runs the same steps, rank 0 prints; peak memory is per GPU",
+    )
     opts = p.parse_args(argv)
     if "fp32" not in opts.precisions:
         p.error("--precisions must include fp32 (the reference is the plain fp32 eager step)")
     device = torch.device(opts.device)
+    if opts.shard_teacher or int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        from rgbhs.runtime import init_runtime
+
+        rt = init_runtime()  # torchrun: the process group (NCCL on GPUs), this rank's device
+        device = rt.device
+        if rt.rank != 0:  # the other ranks run the same steps (the teacher's all-gathers are collectives), silently
+            sys.stdout = open(os.devnull, "w")  # closed at exit
+    extra = [*(["--teacher-backbone", opts.teacher_backbone] if opts.teacher_backbone else [])]
+    extra += ["--shard-teacher"] if opts.shard_teacher else []
     if opts.threads is not None:
         if opts.threads < 1:
             p.error(f"--threads must be >= 1, got {opts.threads}")
@@ -279,11 +302,13 @@ def main(argv: list[str] | None = None) -> None:
     started = time.perf_counter()
     all_rows = []
     for mode in opts.modes:
-        args = run_args(size, mode, opts.teacher_dtype)
+        args = run_args(size, mode, opts.teacher_dtype, extra)
         h, w = args.img_size
         print(
             f"\n{mode}: --size {size}: student {args.backbone} preset {args.preset}, teacher {args.teacher_backbone}, "
-            f"{h}x{w}, batch {args.batch_size}, teacher {opts.teacher_dtype}, {opts.repeats} rounds after "
+            f"{h}x{w}, batch {args.batch_size}, teacher {opts.teacher_dtype}"
+            + (" sharded over the ranks (FSDP2)" if opts.shard_teacher else "")
+            + f", {opts.repeats} rounds after "
             f"{opts.warmup} warm-up, on {device}, "
             + ("eager only" if opts.no_compile else f"compiled: torch.compile(backend={opts.compile_backend!r})"),
             flush=True,

@@ -225,6 +225,27 @@ def case_range_wrong_on_one_rank(rank, part):
     return _range_calls(hs, student, [torch.rand(2, 3, *SIZE, generator=gen, dtype=torch.float64) * level] * 2)
 
 
+def case_app_shard_teacher(rank, part):
+    """The application's --shard-teacher (rgbhs.build.shard_teacher) with a DDP student: one process's loss."""
+    import argparse
+
+    from torch.distributed.fsdp import FSDPModule
+
+    from rgbhs.build import shard_teacher
+
+    teacher, student = build()
+    args = argparse.Namespace(shard_teacher=True, teacher_dtype="float32", explicit=["shard_teacher"])
+    shard_teacher(args, teacher, torch.device("cpu"))
+    assert isinstance(teacher, FSDPModule) and all(isinstance(b, FSDPModule) for b in teacher.blocks)
+    # registered: a method other than forward gathers the parameters too (no random input: the projectors made
+    # below take their initial weights from the global generator, as the reference's)
+    with torch.no_grad():
+        teacher.forward_intermediates(torch.zeros(1, 3, *SIZE, dtype=torch.float64), intermediates_only=True)
+    ddp = DistributedDataParallel(student)
+    hs = HierarchicalSupervision(teacher, ddp).to("cpu")  # .to() reaches the sharded teacher as well
+    return train(student, hs, part, call=ddp, hs_call=DistributedDataParallel(hs))
+
+
 CASES = {name[len("case_") :]: fn for name, fn in globals().items() if name.startswith("case_")}
 
 
@@ -293,6 +314,12 @@ def test_two_ranks_equal_one_process(ranks, name):
     """FSDP2 teacher (per block + root, reshard after forward), FSDP2 student on the hooks and on the explicit path,
     DDP student: loss and gradients of one process on the whole batch."""
     assert_same(result(ranks, name), reference(capture=name != "fsdp_student_explicit"))
+
+
+@pytest.mark.slow
+@needs_gloo
+def test_application_shard_teacher_equals_one_process(ranks):
+    assert_same(result(ranks, "app_shard_teacher"), reference())
 
 
 @pytest.mark.slow
@@ -418,6 +445,31 @@ def test_without_a_process_group_nothing_is_reduced():
         F.luminance_confidence(torch.rand(2, 3, 4, 4), contrast_norm="batch", group="local")
     # group=None: this batch alone, as without a process group
     rgb = torch.rand(2, 3, 4, 4) * 255
-    torch.testing.assert_close(
-        F.luminance_confidence(rgb, contrast_norm="batch", group=None), F.luminance_confidence(rgb, contrast_norm="batch")
-    )
+    alone = F.luminance_confidence(rgb, contrast_norm="batch", group=None)
+    torch.testing.assert_close(alone, F.luminance_confidence(rgb, contrast_norm="batch"))
+
+
+def test_application_shard_teacher_flag(monkeypatch):
+    import argparse
+
+    from rgbhs import build as app_build
+    from rgbhs import cli
+
+    parser = cli.build_parser()
+    args = cli.resolve_args(parser.parse_args(["--synthetic", "--shard-teacher"]))
+    assert args.shard_teacher is True and cli.resolve_args(parser.parse_args(["--synthetic"])).shard_teacher is False
+    with pytest.raises(ValueError, match="--shard-teacher with --no-distill: there is no teacher to shard"):
+        cli.resolve_args(parser.parse_args(["--synthetic", "--no-distill", "--shard-teacher"]))
+    teacher, _ = build()
+    with pytest.raises(ValueError, match="--shard-teacher shards the teacher over the ranks of a torchrun launch"):
+        app_build.shard_teacher(args, teacher, torch.device("cpu"))
+    # the dtype: bfloat16 on CUDA unless --teacher-dtype was given; the teacher's own on the CPU
+    cuda, cpu = torch.device("cuda", 0), torch.device("cpu")
+    plain = argparse.Namespace(teacher_dtype="float32", explicit=["shard_teacher"])
+    given = argparse.Namespace(teacher_dtype="float16", explicit=["shard_teacher", "teacher_dtype"])
+    assert app_build.sharded_teacher_dtype(plain, cpu) is None
+    assert app_build.sharded_teacher_dtype(given, cuda) == torch.float16
+    monkeypatch.setattr(app_build, "device_supports_bf16", lambda device_type: True)  # a CUDA card with bfloat16
+    assert app_build.sharded_teacher_dtype(plain, cuda) == torch.bfloat16
+    monkeypatch.setattr(app_build, "device_supports_bf16", lambda device_type: device_type == "cpu")  # without
+    assert app_build.sharded_teacher_dtype(plain, cuda) is None

@@ -87,11 +87,59 @@ def build_teacher(args: argparse.Namespace, student_config: MSCRFConfig) -> nn.M
     return teacher
 
 
+def sharded_teacher_dtype(args: argparse.Namespace, device: torch.device) -> torch.dtype | None:
+    """The parameter dtype a --shard-teacher teacher runs in: --teacher-dtype when given, else bfloat16 on a CUDA
+    device that has it (a frozen teacher loses nothing for training, and its all-gathers halve), else its own
+    (None)."""
+    name = getattr(args, "teacher_dtype", None) or "float32"
+    if "teacher_dtype" not in getattr(args, "explicit", ()) and device.type == "cuda" and device_supports_bf16("cuda"):
+        name = "bfloat16"
+    return None if name == "float32" else teacher_dtype(name)
+
+
+def shard_teacher(args: argparse.Namespace, teacher: nn.Module, device: torch.device) -> nn.Module:
+    """--shard-teacher: the teacher sharded over the world with FSDP2, as dinov3 shards its teacher: one unit per
+    block, then the root, resharded after every forward (it runs forward only, so nothing stays gathered between
+    steps), parameters all-gathered in :func:`sharded_teacher_dtype`. The blocks do not cast their inputs
+    (``cast_forward_inputs=False``): the RoPE sin/cos the root hands them stay float32 (cast, a DINOv3 teacher's maps
+    move by 0.0078 from a bf16 copy's). Methods other than ``forward`` that code may call on the teacher are
+    registered with ``register_fsdp_forward_method`` (else their parameters are shards in there).
+
+    Raises:
+        ValueError: no process group of more than one rank (one process has nothing to shard over).
+    """
+    import torch.distributed as dist
+    from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard, register_fsdp_forward_method
+
+    from thermo_distill import FeatureTap
+
+    world = dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+    if world < 2:
+        raise ValueError(
+            "--shard-teacher shards the teacher over the ranks of a torchrun launch, but this run is one process "
+            "(no torch.distributed process group of 2 ranks or more): launch it with torchrun --nproc_per_node=N, "
+            "or leave out --shard-teacher (the teacher is then replicated on the device)"
+        )
+    dtype = sharded_teacher_dtype(args, device)
+    blocks = FeatureTap(teacher, attach=False).blocks  # the blocks the supervision's discovery finds
+    for block in blocks:
+        policy = MixedPrecisionPolicy(param_dtype=dtype, cast_forward_inputs=False)
+        fully_shard(block, reshard_after_forward=True, mp_policy=policy)
+    fully_shard(teacher, reshard_after_forward=True, mp_policy=MixedPrecisionPolicy(param_dtype=dtype))
+    for name in ("forward_features", "forward_intermediates", "get_intermediate_layers"):
+        if callable(getattr(teacher, name, None)):
+            register_fsdp_forward_method(teacher, name)
+    return teacher
+
+
 def build_supervision(args: argparse.Namespace, teacher: nn.Module, student: nn.Module) -> HierarchicalSupervision:
     """The wrapper of the run's flags. ``--teacher-dtype`` other than float32 is the wrapper's ``teacher_dtype``:
-    the teacher's forward in that dtype, the alignment losses in float32 as ever."""
+    the teacher's forward in that dtype, the alignment losses in float32 as ever. A --shard-teacher teacher has its
+    dtype from FSDP2's mixed precision (:func:`shard_teacher`) instead."""
     name = getattr(args, "teacher_dtype", None) or "float32"
     dtype = None if name == "float32" else teacher_dtype(name)  # None: the teacher as built (float32), as before
+    if getattr(args, "shard_teacher", False):
+        dtype = None
     try:
         return HierarchicalSupervision(
             teacher,

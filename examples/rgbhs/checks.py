@@ -49,6 +49,8 @@ def validate_precision(a: argparse.Namespace, device: str, bf16_supported: bool)
             )
     if a.no_distill and a.teacher_dtype != "float32" and "teacher_dtype" in a.explicit:
         raise ValueError(f"--teacher-dtype {a.teacher_dtype} with --no-distill: there is no teacher to run")
+    if a.no_distill and getattr(a, "shard_teacher", False):
+        raise ValueError("--shard-teacher with --no-distill: there is no teacher to shard")
 
 
 def validate_args(a: argparse.Namespace) -> None:

@@ -217,6 +217,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="dtype of the frozen RGB teacher's weights and forward; the alignment losses stay float32 [float32]",
     )
+    g.add_argument(
+        "--shard-teacher",
+        action="store_true",
+        default=None,
+        help="under torchrun: shard the frozen teacher over the ranks with FSDP2 (per block + root, resharded after "
+        "each forward), its parameters all-gathered in --teacher-dtype, bfloat16 on CUDA unless given (docs/usage.md "
+        "'A teacher sharded with FSDP2')",
+    )
     g.add_argument("--seed", type=int, default=None, help="seed of everything (init, sampling, augmentation) [0]")
     g.add_argument("--log-every", type=int, default=None, help="log the training losses every N steps [10]")
     g = p.add_argument_group("hierarchical supervision (paper Eq. 2-12)")

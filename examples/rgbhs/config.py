@@ -122,6 +122,7 @@ PLAIN_DEFAULTS: dict[str, Any] = {
     "synthetic": False,
     "pretrained": False,
     "teacher_dtype": "float32",
+    "shard_teacher": False,
     "no_distill": False,
     "no_map": False,
     "no_latent": False,

@@ -13,7 +13,16 @@ import torch
 from torch import nn
 from torch.utils.data import DistributedSampler
 
-from rgbhs.build import TrainNet, amp_mode, autocast, build_student, build_supervision, build_teacher, unwrap
+from rgbhs.build import (
+    TrainNet,
+    amp_mode,
+    autocast,
+    build_student,
+    build_supervision,
+    build_teacher,
+    shard_teacher,
+    unwrap,
+)
 from rgbhs.checkpoint import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
@@ -138,6 +147,8 @@ def train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None,
     hs = None
     if distill:
         teacher = build_teacher(args, model.config).to(rt.device)
+        if getattr(args, "shard_teacher", False):
+            teacher = shard_teacher(args, teacher, rt.device)
         hs = build_supervision(args, teacher, model).to(rt.device)
         if ckpt is not None and ckpt.get("wrapper") is not None:
             hs.load_state_dict(ckpt["wrapper"])
