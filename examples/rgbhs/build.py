@@ -101,8 +101,9 @@ def shard_teacher(args: argparse.Namespace, teacher: nn.Module, device: torch.de
     """--shard-teacher: the teacher sharded over the world with FSDP2, as dinov3 shards its teacher: one unit per
     block, then the root, resharded after every forward (it runs forward only, so nothing stays gathered between
     steps), parameters all-gathered in :func:`sharded_teacher_dtype`. The blocks do not cast their inputs
-    (``cast_forward_inputs=False``): the RoPE sin/cos the root hands them stay float32 (cast, a DINOv3 teacher's maps
-    move by 0.0078 from a bf16 copy's). Methods other than ``forward`` that code may call on the teacher are
+    (``cast_forward_inputs=False``): FSDP2 does not round the RoPE sin/cos the root hands them to bf16 (issue 27
+    reports a DINOv3 teacher's maps 0.0078 off a bf16 copy's with the cast; a tiny timm Eva gave 0.0 either way,
+    2 gloo processes). Methods other than ``forward`` that code may call on the teacher are
     registered with ``register_fsdp_forward_method`` (else their parameters are shards in there).
 
     Raises:
