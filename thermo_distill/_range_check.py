@@ -18,6 +18,11 @@ between the two:
   trains on a declaration that may be wrong; ``CALLS`` of them in a row at the start are an error.
 
 A ``confidence=`` given on those first calls is compared with [0, 1].
+
+Under a process group every rank takes the same decision, the one a single process would take on the global batch:
+the bounds it judges are all-reduced over the ranks (``_distributed.global_bounds``, only on these first calls), and
+so is the test for 8-bit levels (``_distributed.on_every_rank``), so either every rank goes on or every rank raises
+the same message (a rank raising alone would leave the others waiting in the next collective until its timeout).
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ._distributed import global_bounds, on_every_rank
 from ._runtime import has_data
 from ._teacher_input import TeacherInput
 
@@ -58,10 +64,11 @@ class Verdict:
 
 
 def _bounds(x: Tensor) -> tuple[float, float]:
-    """``min(x), max(x)`` read to the host (float32, float64 for float64 ``x``)."""
+    """``min(x), max(x)`` over the global batch (every rank's ``x`` under a process group) read to the host
+    (float32, float64 for float64 ``x``): every decision below is taken on these, so it is the same on every rank."""
     x = x.detach()
     low, high = (float(v) for v in torch.stack(torch.aminmax(x if x.dtype == torch.float64 else x.float())).tolist())
-    return low, high
+    return global_bounds(low, high, x)
 
 
 def _eight_bit_levels(x: Tensor, low: float, high: float) -> bool:
@@ -164,7 +171,7 @@ class RangeCheck:
                 "rgb_input='normalized', teacher_normalization='imagenet' (or its (mean, std))",
                 seen,
             )
-        if top > 1 + OUT_OF_RANGE and _eight_bit_levels(rgb, low, high):
+        if top > 1 + OUT_OF_RANGE and on_every_rank(_eight_bit_levels(rgb, low, high), rgb):
             return Verdict(
                 "contradicts",
                 f"the rgb batch holds 8-bit levels divided by 255 (every value a multiple of 1/255 in [0, 1], up to "
@@ -199,7 +206,7 @@ class RangeCheck:
         if low < -OUT_OF_RANGE or high > 1 + OUT_OF_RANGE:
             # darker than the mean somewhere, or brighter than any raw [0, 1] image (snow, overexposure)
             return Verdict("settles", bounds=(low, high))
-        if _eight_bit_levels(rgb, low, high):
+        if on_every_rank(_eight_bit_levels(rgb, low, high), rgb):
             return Verdict(
                 "contradicts",
                 "rgb_input='normalized' declares rgb normalized with teacher_normalization="
