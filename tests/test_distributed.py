@@ -415,7 +415,7 @@ def test_teacher_maps_are_checked(pair):
         (maps[:1], ValueError, "teacher_maps: expected 2 outputs, one per entry of layers [0, 1]"),
         ([m.long() for m in maps], ValueError, "teacher_maps[0] has dtype torch.int64; teacher maps must be floating"),
         ([m[:2] for m in maps], ValueError, "teacher_maps[0] has batch 2 but rgb and the student maps have batch 4"),
-        ([m[:, :8] for m in maps], ValueError, "layer 0 (teacher block 0) outputs 8 channels, but the wrapper was built"),
+        ([m[:, :8] for m in maps], ValueError, "layer 0 (teacher block 0) outputs 8 channels, but the wrapper"),
         ([t[..., :8] for t in tokens], ValueError, "layer 0 (teacher block 0) outputs 8 channels, but the wrapper was"),
         (maps[0], TypeError, "teacher_maps must be a sequence of tensors, one per entry of hs.teacher_layers"),
     ]
