@@ -52,6 +52,7 @@ from rgbhs import cli, runtime
 from rgbhs import config as run_config
 from rgbhs.data import loader as data_loader
 from rgbhs.models.config import build_encoder
+from rgbhs.step import train_step
 from rgbhs.synthetic import prepare
 from rgbhs.synthetic import teacher as pretraining
 from thermo_distill.supervision import HierarchicalSupervision
@@ -224,6 +225,10 @@ def probe_encoder(
 
 
 # ------------------------------------------------------------------------------------------------ the training
+# The study's step runs in float32 (no autocast).
+FLOAT32 = argparse.Namespace(amp="off")
+
+
 def train_by_alignment(
     student: nn.Module,
     teacher: nn.Module,
@@ -237,9 +242,10 @@ def train_by_alignment(
 ) -> dict[str, Any]:
     """Train ``student`` by the hierarchical supervision loss alone toward the frozen ``teacher`` (no depth loss).
 
-    Every step: the student's blocks are captured on the batch's ``thermal`` images, ``hs(rgb, confidence=...)``
-    gives the loss; AdamW, cosine decay to 0 over ``steps``. ``loader`` yields the train items (``thermal``,
-    ``rgb``, ``confidence``). Returns the loss at the first and the last 10 % of the steps and the seconds.
+    Every step (``rgbhs.step.train_step``, the training loop's): the student's blocks are captured on the batch's
+    ``thermal`` images, ``hs(rgb, confidence=...)`` gives the loss; AdamW, cosine decay to 0 over ``steps``.
+    ``loader`` yields the train items (``thermal``, ``rgb``, ``confidence``). Returns the loss at the first and the
+    last 10 % of the steps and the seconds.
     """
     options = {"verification": "weight", **dict(loss_options or {})}
     hs = HierarchicalSupervision(teacher, student, **options)
@@ -248,6 +254,11 @@ def train_by_alignment(
     schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 0.5 * (1 + math.cos(math.pi * s / steps)))
     indices = list(range(len(student.blocks)))
     losses: list[float] = []
+
+    def aligned(batch: Mapping[str, Tensor]) -> dict[str, Tensor]:  # the step's forward: the alignment loss alone
+        student.forward_intermediates(batch["thermal"], indices=indices, intermediates_only=True)
+        return {"loss": hs(batch["rgb"], confidence=batch["confidence"]).loss}
+
     step, epoch, start = 0, 0, time.perf_counter()
     try:
         while step < steps:
@@ -257,11 +268,7 @@ def train_by_alignment(
             for batch in loader:
                 if step >= steps:
                     break
-                student.forward_intermediates(batch["thermal"], indices=indices, intermediates_only=True)
-                loss = hs(batch["rgb"], confidence=batch["confidence"]).loss
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
+                loss = train_step(aligned, batch, optimizer, FLOAT32, batch["thermal"].device)["loss"]
                 schedule.step()
                 value = float(loss.detach())
                 if not math.isfinite(value):

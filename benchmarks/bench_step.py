@@ -1,8 +1,9 @@
 """One training step of MSCRF and of RGB-HS at MS^2 size: eager against ``torch.compile``, float32 against bf16.
 
 The step is ``train_ms2.py``'s own: the networks come from ``rgbhs.build`` (``build_student``, ``build_teacher``,
-``build_supervision``, ``TrainNet``) with the flags of a real run, and one step is ``TrainNet`` forward under
-``rgbhs.build.autocast``, backward, AdamW step. Per mode (mono at the paper's batch 6, stereo at batch 4) and in
+``build_supervision``, ``TrainNet``) with the flags of a real run, and one step is the loop's function
+``rgbhs.step.train_step``: ``TrainNet`` forward under ``rgbhs.build.autocast``, backward, AdamW step, gradients
+freed. Per mode (mono at the paper's batch 6, stereo at batch 4) and in
 one process, every variant of
 
 - ``plain``: the MSCRF student with its depth loss (the baseline, no teacher), or ``rgbhs``: the same student with
@@ -55,6 +56,7 @@ from _measure import human_bytes, machine_description, peak_bytes, print_table_h
 from bench_supervision import interleaved, paired_ratio, timer
 from rgbhs import build, cli
 from rgbhs.data.transforms import normalize_rgb
+from rgbhs.step import train_step
 
 SIZES: dict[str, list[str]] = {
     "ms2": ["--backbone", "vit_base_patch16_dinov3", "--preset", "vit_b", "--img-size", "256", "640"],
@@ -110,12 +112,9 @@ class Variant:
         return tensor_bytes([*self.held, *state, *self.batch.values()])
 
     def __call__(self) -> None:
-        with build.autocast(self.amp_args, self.device):
-            losses = self.net(self.batch)
-        losses["loss"].backward()
-        self.optimizer.step()
-        # grads freed here, not at the next step's start: between steps only weights and optimizer state are held
-        self.optimizer.zero_grad(set_to_none=True)
+        # the loop's step: it frees the gradients before its forward and at its end, so between steps only what
+        # resident_bytes counts is held
+        train_step(self.net, self.batch, self.optimizer, self.amp_args, self.device)
 
 
 def build_variants(

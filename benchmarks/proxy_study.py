@@ -48,11 +48,15 @@ from rgbhs import config as run_config
 from rgbhs import evaluate as evaluation
 from rgbhs.data import loader as data_loader
 from rgbhs.models.mscrf import build_mscrf
+from rgbhs.step import train_step
 from rgbhs.synthetic import prepare
 from rgbhs.synthetic import teacher as pretraining
 from thermo_distill.weights import load_encoder_weights
 
 __all__ = ["CONDITIONS", "FRACTION_CONDITIONS", "linear_cka", "main", "merge_results", "report", "run_study"]
+
+# The study's step runs in float32 (no autocast), whatever --amp would resolve to on the host.
+FLOAT32 = argparse.Namespace(amp="off")
 
 # name -> (description, encoder init, train_ms2 flags)
 CONDITIONS: dict[str, tuple[str, str, tuple[str, ...]]] = {
@@ -197,6 +201,15 @@ def train_one(
     history: list[dict[str, float]] = []
     grads: dict[str, dict[str, list[float]]] = {}
     step, epoch, start = 0, 0, time.perf_counter()
+
+    def probe(losses: dict[str, Tensor]) -> None:  # each term's gradient per block, before the step's backward
+        if distill and step in probe_steps:
+            blocks = list(model.encoder.blocks)
+            grads[str(step)] = {
+                "depth": _grad_norms(losses["depth_loss"], blocks),
+                "align": _grad_norms(losses["distill_loss"], blocks),
+            }
+
     while step < total:
         sampler.set_epoch(epoch)
         full.set_epoch(epoch)
@@ -204,16 +217,7 @@ def train_one(
         for batch in loader:
             if step >= total:
                 break
-            losses = net(batch)
-            if distill and step in probe_steps:
-                blocks = list(model.encoder.blocks)
-                grads[str(step)] = {
-                    "depth": _grad_norms(losses["depth_loss"], blocks),
-                    "align": _grad_norms(losses["distill_loss"], blocks),
-                }
-            optimizer.zero_grad(set_to_none=True)
-            losses["loss"].backward()
-            optimizer.step()
+            losses = train_step(net, batch, optimizer, FLOAT32, rt.device, before_backward=probe)
             schedule.step()
             values = {k: float(v.detach()) for k, v in losses.items()}
             if not math.isfinite(values["loss"]):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 from pathlib import Path
 
 import pytest
@@ -93,3 +94,47 @@ def test_the_resolved_configuration_reads_back_as_the_same_run(tmp_path: Path) -
         k: v for k, v in vars(args).items() if k not in skip
     }
     assert isinstance(again, argparse.Namespace) and again.epochs == 3
+
+
+# Help texts whose [bracket] describes its default in words (or by another flag) rather than naming a value.
+DESCRIBED = {"teacher_backbone", "preset", "teacher_kwargs", "weights_prefix", "teacher_weights_prefix", "amp"}
+DESCRIBED |= {"align_layers", "output_dir"}
+
+
+def test_every_bracketed_default_in_help_is_what_a_run_resolves_to(tmp_path: Path) -> None:
+    """The [default] at the end of each flag's help is the value resolve_args gives when the flag is not given (mono,
+    stereo, --synthetic); the model's own default where resolve_args leaves None (the network's config fills it)."""
+    from rgbhs.build import model_config
+    from rgbhs.synthetic import prepare
+
+    parser = build_parser()
+    mono = resolve_args(parser.parse_args(["--data-root", str(tmp_path)]))
+    stereo = resolve_args(parser.parse_args(["--data-root", str(tmp_path), "--mode", "stereo"]))
+    synthetic = resolve_args(parser.parse_args(["--synthetic"]))
+    elsewhere = {
+        "matching_features": model_config(stereo).matching_features,
+        "data_cache": prepare.SYNTHETIC_DATA_CACHE.as_posix(),
+        "teacher_cache": prepare.SYNTHETIC_TEACHER_CACHE.as_posix(),
+    }
+
+    def same(text: str, dest: str, args: argparse.Namespace) -> bool:
+        value = getattr(args, dest) if getattr(args, dest) is not None else elsewhere[dest]
+        if isinstance(value, tuple):
+            return text.split() == [str(v) for v in value]
+        return float(text) == value if isinstance(value, float) else text == str(value)
+
+    checked = []
+    for action in parser._actions:
+        bracket = re.search(r"\[([^\[\]]+)\]$", action.help or "")
+        if bracket is None or action.dest in DESCRIBED:
+            continue
+        text, _, synthetic_text = bracket[1].partition("; --synthetic ")
+        if synthetic_text:
+            assert same(synthetic_text, action.dest, synthetic), (action.dest, synthetic_text)
+        per_mode = re.fullmatch(r"(\S+) mono, (\S+) stereo", text)
+        if per_mode:
+            assert same(per_mode[1], action.dest, mono) and same(per_mode[2], action.dest, stereo), action.dest
+        elif action.dest != "workers":  # [the CPUs of the process's affinity ...]: rgbhs.data.loader's own tests
+            assert same(text.removesuffix(", torch's default"), action.dest, mono), (action.dest, text)
+        checked.append(action.dest)
+    assert len(checked) == 24, checked  # every bracket that names a value was compared

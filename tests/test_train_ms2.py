@@ -38,6 +38,7 @@ from rgbhs.data.ms2 import MS2Dataset
 from rgbhs.data.transforms import normalize_rgb
 from rgbhs.models.config import MSCRFConfig
 from rgbhs.models.mscrf import MSCRF, MSCRFStereo, build_mscrf
+from rgbhs.step import train_step
 from rgbhs.synthetic import prepare
 from thermo_distill.metrics import DEPTH_METRIC_KEYS, DISPARITY_METRIC_KEYS
 
@@ -295,6 +296,19 @@ def test_resume_continues_exactly(mono_run: dict, tmp_path: Path) -> None:
     got_metrics = json.loads((split / "metrics.json").read_text())
     for name, values in expected_metrics.items():
         assert got_metrics[name] == pytest.approx(values, rel=1e-5), name
+
+
+def test_a_train_checkpoint_keeps_the_keys_of_version_1(mono_run: dict) -> None:
+    """The run state (rgbhs.checkpoint.RunState) goes into last.pt under the keys, in the order, that train
+    checkpoints have had since version 1 (so that those of before resume, and new ones load in the code of before),
+    and reads back from them as it was written."""
+    last = torch.load(mono_run["out"] / "last.pt", map_location="cpu", weights_only=True)
+    assert list(last) == [
+        "format", "version", "kind", "model_config", "model", "wrapper", "optimizer", "scheduler", "scaler",
+        "epoch", "step", "best_val", "best_epoch", "val_metrics", "train_depth_sum", "train_depth_count",
+        "train_mean_depth", "rng", "args", "settings"]  # fmt: skip
+    written = ckpts.RunState.from_checkpoint(last).to_checkpoint()
+    assert written == {k: last[k] for k in written} and (last["epoch"], last["step"]) == (1, 2)
 
 
 # --------------------------------------------------------------------------------------------------- DDP
@@ -816,6 +830,57 @@ def test_a_bf16_training_step_gives_finite_float32_losses() -> None:
         assert any(float(g.abs().sum()) > 0 for g in grads), name
     assert all(p.grad is None for p in teacher.parameters())  # frozen
     hs.remove()
+
+
+def test_the_training_step_frees_the_gradients_and_trains_as_the_loop_did() -> None:
+    """rgbhs.step.train_step (the loop's, bench_step's and proxy_study's step) leaves no gradient behind it, does
+    not add gradients left by a backward before it to its own, and two steps of it give bit for bit the losses and
+    weights of the loop's order before it (forward, zero_grad, backward, AdamW step), from the same initialization."""
+
+    def built() -> tuple[torch.nn.Module, torch.optim.Optimizer, object]:
+        torch.manual_seed(0)
+        student = build.build_student(args)
+        hs = build.build_supervision(args, build.build_teacher(args, student.config), student)
+        net = build.TrainNet(student, hs, stereo=False).train()
+        return net, torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=1e-3), hs
+
+    args, cpu, batch = _tiny_step_args(), torch.device("cpu"), _tiny_batch()
+    (net, optimizer, hs), (ref, ref_optimizer, ref_hs) = built(), built()
+    for index in range(2):
+        if index == 1:  # a stray backward between steps: its gradients must not reach the next step's update
+            (sum(p.sum() for p in net.parameters() if p.requires_grad) * 1e3).backward()
+        losses = train_step(net, batch, optimizer, args, cpu)
+        assert all(p.grad is None for p in net.parameters())
+        with build.autocast(args, cpu):
+            expected = ref(batch)
+        ref_optimizer.zero_grad(set_to_none=True)
+        expected["loss"].backward()
+        ref_optimizer.step()
+        assert {k: float(v.detach()) for k, v in losses.items()} == {k: float(v.detach()) for k, v in expected.items()}
+    hs.remove()
+    ref_hs.remove()
+    for (name, got), want in zip(net.state_dict().items(), ref.state_dict().values(), strict=True):
+        assert torch.equal(got, want), name
+
+
+def test_the_loop_frees_the_previous_steps_gradients_before_the_next_forward(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """At every forward of a training run (2 steps of 1 epoch) no parameter holds a gradient: the previous step's
+    are freed before it, not after it (at fc1e028 the loop called zero_grad after the forward, and the second
+    forward ran with the first step's gradients held)."""
+    held: list[int] = []
+    forward = build.TrainNet.forward
+
+    def recording(self, batch):  # type: ignore[no-untyped-def]
+        if self.training:
+            held.append(sum(p.grad is not None for p in self.parameters()))
+        return forward(self, batch)
+
+    monkeypatch.setattr(build.TrainNet, "forward", recording)
+    monkeypatch.setattr(prepare, "SYNTHETIC_FRAMES", TINY_FRAMES)
+    run(["--synthetic", *common(tmp_path / "data", tmp_path / "out", "--no-distill")])
+    assert held == [0, 0]
 
 
 def test_fp16_run_keeps_its_grad_scaler_and_old_checkpoints_still_load(mono_run: dict, tmp_path: Path) -> None:

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import errno
+import math
 import os
 import shutil
 from collections.abc import Mapping
@@ -16,6 +18,7 @@ import torch
 from torch import nn
 
 from rgbhs.config import RESTORED, SETTINGS
+from rgbhs.runtime import rng_state
 from thermo_distill.weights import WeightsError, safe_torch_load
 
 CHECKPOINT_FORMAT = "thermo_distill/train_ms2"
@@ -73,14 +76,93 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 _STUDENT_KEYS = ("model_config", "model", "settings")
 
 
+@dataclasses.dataclass
+class RunState:
+    """Where a training run stands: what the loop updates, a checkpoint holds and a resumed run starts from.
+
+    ``epoch``: epochs completed (the next one to train is ``epoch``, 0-based); ``step``: optimizer steps taken;
+    ``best_val`` / ``best_epoch``: the lowest val AbsRel so far and its epoch (1-based; -1 before any); ``val_metrics``:
+    the last validation's metrics; ``train_depth_sum`` / ``train_depth_count``: the sum and count of the valid
+    ground-truth depths the training has seen, over every rank (the mean-depth baseline's prediction).
+
+    :meth:`to_checkpoint` gives the keys of a ``train`` checkpoint that checkpoints have held since version 1, in
+    their order, ``train_mean_depth`` included; :meth:`from_checkpoint` reads them back.
+    """
+
+    epoch: int = 0
+    step: int = 0
+    best_val: float = math.inf
+    best_epoch: int = -1
+    val_metrics: dict[str, float] = dataclasses.field(default_factory=dict)
+    train_depth_sum: float = 0.0
+    train_depth_count: float = 0.0
+
+    @property
+    def train_mean_depth(self) -> float:
+        return self.train_depth_sum / max(self.train_depth_count, 1.0)
+
+    def to_checkpoint(self) -> dict[str, Any]:
+        return {
+            "epoch": self.epoch,
+            "step": self.step,
+            "best_val": self.best_val,
+            "best_epoch": self.best_epoch,
+            "val_metrics": dict(self.val_metrics),
+            "train_depth_sum": self.train_depth_sum,
+            "train_depth_count": self.train_depth_count,
+            "train_mean_depth": self.train_mean_depth,
+        }
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: Mapping[str, Any]) -> RunState:
+        """The state a ``train`` checkpoint holds (one read by :func:`load_checkpoint`, which checked the keys)."""
+        return cls(
+            epoch=int(ckpt["epoch"]),
+            step=int(ckpt["step"]),
+            best_val=float(ckpt["best_val"]),
+            best_epoch=int(ckpt["best_epoch"]),
+            val_metrics=dict(ckpt.get("val_metrics") or {}),
+            train_depth_sum=float(ckpt["train_depth_sum"]),
+            train_depth_count=float(ckpt["train_depth_count"]),
+        )
+
+
+# A train checkpoint resumes from every field of the run state but val_metrics (what the last validation gave, kept
+# for the reader; train_mean_depth is derived from the sums).
+_RUN_STATE_KEYS = tuple(f.name for f in dataclasses.fields(RunState) if f.name != "val_metrics")
+
+
 _REQUIRED_KEYS = {
     "student": _STUDENT_KEYS,
-    "train": (
-        *_STUDENT_KEYS,
-        *("wrapper", "optimizer", "scheduler", "epoch", "step", "best_val", "best_epoch", "rng", "args"),
-        *("train_depth_sum", "train_depth_count"),
-    ),
+    "train": (*_STUDENT_KEYS, "wrapper", "optimizer", "scheduler", "rng", "args", *_RUN_STATE_KEYS),
 }
+
+
+def train_checkpoint(
+    state: RunState,
+    model: nn.Module,
+    hs: nn.Module | None,
+    optimizer: torch.optim.Optimizer,
+    scheduler: Any,
+    scaler: torch.amp.GradScaler | None,
+    args: argparse.Namespace,
+) -> dict[str, Any]:
+    """``last.pt`` / ``best.pt``: everything a resumed run continues from exactly (the RNG states of now)."""
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "kind": "train",
+        "model_config": model.config.to_dict(),
+        "model": model.state_dict(),
+        "wrapper": hs.state_dict() if hs is not None else None,
+        "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        "scaler": scaler.state_dict() if scaler is not None else None,
+        **state.to_checkpoint(),
+        "rng": rng_state(),
+        "args": saved_args(args),
+        "settings": settings_of(args),
+    }
 
 
 def atomic_save(obj: Any, path: Path) -> None:

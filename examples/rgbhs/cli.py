@@ -4,7 +4,9 @@ not given (a resumed run's or a checkpoint's settings, then ``--synthetic``, the
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -26,7 +28,7 @@ from rgbhs.config import (
 )
 from rgbhs.data.loader import WORKERS_CAP
 from rgbhs.data.ms2 import PREPROCESS_CHOICES
-from rgbhs.models.config import MATCHING_FEATURES
+from rgbhs.models.config import MATCHING_FEATURES, MSCRFConfig
 
 
 def _json_object(text: str) -> dict[str, Any]:
@@ -53,6 +55,40 @@ def _fraction(text: str) -> float:
     if not 0.0 < value <= 1.0:
         raise argparse.ArgumentTypeError(f"expected a fraction in (0, 1] such as 0.25 or 1/16, got {text!r}")
     return value
+
+
+# A help text that ends in [DEFAULT] (or [DEFAULT:<format spec>]) shows the value that resolve_args fills the flag
+# with from the tables (rgbhs.config.PLAIN_DEFAULTS, REAL_DEFAULTS; the model's own for the model's options): typed
+# once, in the table, so that --help cannot say another value than a run uses.
+_DEFAULT_MARK = re.compile(r"\[DEFAULT(?::([^\]]*))?\]$")
+_MODEL_DEFAULTS = {f.name: f.default for f in dataclasses.fields(MSCRFConfig)}
+
+
+def _shown(value: Any, spec: str = "") -> str:
+    """A default as --help shows it: a tuple as its items (``256 640``), a per-mode table as ``30 mono, 40 stereo``,
+    a float under 1e-3 in short scientific form (``1e-4``), anything else as ``format(value, spec)``."""
+    if isinstance(value, Mapping):
+        return ", ".join(f"{_shown(v, spec)} {mode}" for mode, v in value.items())
+    if isinstance(value, tuple):
+        return " ".join(_shown(v, spec) for v in value)
+    if isinstance(value, float) and not spec and 0 < abs(value) < 1e-3:
+        mantissa, exponent = f"{value:e}".split("e")
+        return f"{mantissa.rstrip('0').rstrip('.')}e{int(exponent)}"
+    return format(value, spec)
+
+
+def _show_defaults(parser: argparse.ArgumentParser) -> None:
+    """Write each flag's table default where its help text ends in the [DEFAULT] mark."""
+    for action in parser._actions:
+        mark = _DEFAULT_MARK.search(action.help or "")
+        if mark is None:
+            continue
+        for table in (PLAIN_DEFAULTS, REAL_DEFAULTS, _MODEL_DEFAULTS):
+            if action.dest in table:
+                break
+        else:
+            raise KeyError(f"--help of {action.option_strings[0]} shows a default that no table holds")
+        action.help = action.help[: mark.start()] + f"[{_shown(table[action.dest], mark.group(1) or '')}]"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -112,7 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="pair-rich, label-scarce training: only this fraction of the training frames keeps its depth (evenly "
         "spaced in the reader's order: 1/16 keeps frames 0, 16, 32, ... of the split); the alignment still sees "
-        "every RGB-thermal pair, validation and tests are unchanged. A number or a ratio such as 1/16 [1]",
+        "every RGB-thermal pair, validation and tests are unchanged. A number or a ratio such as 1/16 [DEFAULT:g]",
     )
     g.add_argument(
         "--labelled-frames",
@@ -122,24 +158,24 @@ def build_parser() -> argparse.ArgumentParser:
         "'SEQUENCE FRAME' a line (e.g. '_2021-08-02-10-27-41 000016'; '#' starts a comment); the other training "
         "frames are seen by the alignment only",
     )
-    g.add_argument("--img-size", type=int, nargs=2, default=None, metavar=("H", "W"), help="input size [256 640]")
+    g.add_argument("--img-size", type=int, nargs=2, default=None, metavar=("H", "W"), help="input size [DEFAULT]")
     g.add_argument(
         "--workers",
         type=int,
         default=None,
         help=f"DataLoader workers per process [the CPUs of the process's affinity / processes per node - 1, at most "
-        f"{WORKERS_CAP}; --synthetic 0]",
+        f"{WORKERS_CAP}; --synthetic {SYNTHETIC_CONFIG['workers']}]",
     )
     g.add_argument(
         "--preprocess",
         choices=PREPROCESS_CHOICES,
         default=None,
         help="where the thermal percentile clip, the normalizations and the RGB confidence run: in the loader "
-        "workers, or batched on the training device (the workers then only decode and resample) [worker]",
+        "workers, or batched on the training device (the workers then only decode and resample) [DEFAULT]",
     )
     g = p.add_argument_group("model")
-    g.add_argument("--mode", choices=("mono", "stereo"), default=None, help="mono or stereo network [mono]")
-    g.add_argument("--backbone", default=None, help="timm encoder of the thermal student [vit_base_patch16_dinov3]")
+    g.add_argument("--mode", choices=("mono", "stereo"), default=None, help="mono or stereo network [DEFAULT]")
+    g.add_argument("--backbone", default=None, help="timm encoder of the thermal student [DEFAULT]")
     g.add_argument("--teacher-backbone", default=None, help="timm encoder of the RGB teacher [= --backbone]")
     g.add_argument(
         "--preset",
@@ -185,21 +221,30 @@ def build_parser() -> argparse.ArgumentParser:
         help="let timm download pretrained weights for an encoder without a weights file (needs a network)",
     )
     g.add_argument(
-        "--max-disp", type=int, default=None, help="stereo: largest disparity of the network [192; --synthetic 32]"
+        "--max-disp",
+        type=int,
+        default=None,
+        help=f"stereo: largest disparity of the network [{REAL_DEFAULTS['max_disp']}; --synthetic "
+        f"{SYNTHETIC_CONFIG['max_disp']}]",
     )
     g.add_argument(
         "--matching-features",
         choices=MATCHING_FEATURES,
         default=None,
         help="stereo: features of the cost volumes, a small conv stem on the thermal image or the reassembled ViT "
-        "features (MSCRF's literal design) [stem]",
+        "features (MSCRF's literal design) [DEFAULT]",
     )
     g = p.add_argument_group("training")
-    g.add_argument("--epochs", type=int, default=None, help="epochs [30 mono, 40 stereo]")
-    g.add_argument("--batch-size", type=int, default=None, help="images per process and step [6 mono, 4 stereo]")
-    g.add_argument("--lr", type=float, default=None, help="AdamW learning rate [1e-4]")
-    g.add_argument("--weight-decay", type=float, default=None, help="AdamW weight decay [0.01, torch's default]")
-    g.add_argument("--max-steps", type=int, default=None, help="at most this many batches an epoch [5000]")
+    g.add_argument("--epochs", type=int, default=None, help="epochs [DEFAULT]")
+    g.add_argument("--batch-size", type=int, default=None, help="images per process and step [DEFAULT]")
+    g.add_argument("--lr", type=float, default=None, help="AdamW learning rate [DEFAULT]")
+    g.add_argument(
+        "--weight-decay",
+        type=float,
+        default=None,
+        help=f"AdamW weight decay [{PLAIN_DEFAULTS['weight_decay']}, torch's default]",
+    )
+    g.add_argument("--max-steps", type=int, default=None, help="at most this many batches an epoch [DEFAULT]")
     g.add_argument(
         "--amp",
         type=amp_choice,
@@ -208,30 +253,31 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="{bf16,fp16,off,auto}",
         help="mixed precision: bf16 autocast, fp16 autocast with a GradScaler, or off; --amp alone (auto) is bf16 "
-        "where the device has bfloat16 (the CPU, CUDA from Ampere on), else fp16 [bf16 on CUDA with bfloat16, "
-        "else off]",
+        "where the device has bfloat16 (the CPU, CUDA from Ampere on), else fp16 "
+        f"[{resolve_amp(None, 'cuda', bf16_supported=True)} on CUDA with bfloat16, "
+        f"else {resolve_amp(None, 'cpu', bf16_supported=True)}]",
     )
     g.add_argument(
         "--teacher-dtype",
         choices=TEACHER_DTYPE_CHOICES,
         default=None,
-        help="dtype of the frozen RGB teacher's weights and forward; the alignment losses stay float32 [float32]",
+        help="dtype of the frozen RGB teacher's weights and forward; the alignment losses stay float32 [DEFAULT]",
     )
-    g.add_argument("--seed", type=int, default=None, help="seed of everything (init, sampling, augmentation) [0]")
-    g.add_argument("--log-every", type=int, default=None, help="log the training losses every N steps [10]")
+    g.add_argument("--seed", type=int, default=None, help="seed of everything (init, sampling, augmentation) [DEFAULT]")
+    g.add_argument("--log-every", type=int, default=None, help="log the training losses every N steps [DEFAULT]")
     g = p.add_argument_group("hierarchical supervision (paper Eq. 2-12)")
     g.add_argument("--no-distill", action="store_true", default=None, help="no teacher: the MSCRF + ViT baseline")
     g.add_argument("--no-map", action="store_true", default=None, help="lambda_map = 0 (Table 4: latent only)")
     g.add_argument("--no-latent", action="store_true", default=None, help="lambda_cos = lambda_kl = 0 (map only)")
-    g.add_argument("--lambda-map", type=float, default=None, help="weight of the correlation loss [0.5]")
-    g.add_argument("--lambda-cos", type=float, default=None, help="weight of the cosine loss [1.0]")
-    g.add_argument("--lambda-kl", type=float, default=None, help="weight of the KL loss [0.1]")
-    g.add_argument("--temperature", type=float, default=None, help="softmax temperature of the KL loss [1.0]")
+    g.add_argument("--lambda-map", type=float, default=None, help="weight of the correlation loss [DEFAULT]")
+    g.add_argument("--lambda-cos", type=float, default=None, help="weight of the cosine loss [DEFAULT]")
+    g.add_argument("--lambda-kl", type=float, default=None, help="weight of the KL loss [DEFAULT]")
+    g.add_argument("--temperature", type=float, default=None, help="softmax temperature of the KL loss [DEFAULT]")
     g.add_argument(
         "--verification",
         choices=VERIFICATION_CHOICES,
         default=None,
-        help="how the RGB confidence is applied (none = Table 5 without verification) [weight]",
+        help="how the RGB confidence is applied (none = Table 5 without verification) [DEFAULT]",
     )
     g.add_argument(
         "--align-layers",
@@ -256,7 +302,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument(
         "--no-onnx", action="store_true", default=None, help="--profile: skip the ONNX export and its CPU timing"
     )
-    g.add_argument("--num-vis", type=int, default=None, help="PNGs saved per evaluated split [4]")
+    g.add_argument("--num-vis", type=int, default=None, help="PNGs saved per evaluated split [DEFAULT]")
+    _show_defaults(p)
     return p
 
 

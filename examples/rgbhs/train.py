@@ -13,16 +13,14 @@ import torch
 from torch import nn
 from torch.utils.data import DistributedSampler
 
-from rgbhs.build import TrainNet, amp_mode, autocast, build_student, build_supervision, build_teacher, unwrap
+from rgbhs.build import TrainNet, amp_mode, build_student, build_supervision, build_teacher, unwrap
 from rgbhs.checkpoint import (
-    CHECKPOINT_FORMAT,
-    CHECKPOINT_VERSION,
+    RunState,
     atomic_save,
     load_checkpoint,
     reconcile_best,
-    saved_args,
-    settings_of,
     student_checkpoint,
+    train_checkpoint,
 )
 from rgbhs.cli import build_parser
 from rgbhs.config import alignment_lambdas, write_resolved_config
@@ -32,7 +30,8 @@ from rgbhs.evaluate import check_finite_metrics, check_has_ground_truth, evaluat
 from rgbhs.log import SMALL_ALIGNMENT_SHARE, Logger, alignment_share, loss_terms, progress, progress_fields
 from rgbhs.models.config import MSCRFConfig
 from rgbhs.models.mscrf import build_mscrf
-from rgbhs.runtime import Runtime, rng_state, set_rng_state
+from rgbhs.runtime import Runtime, set_rng_state
+from rgbhs.step import train_step
 from rgbhs.tables import report_results
 
 
@@ -151,23 +150,20 @@ def train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None,
     # fp16 overflows without loss scaling; bf16 has float32's exponent range and needs no scaler.
     scaler = torch.amp.GradScaler(rt.device.type) if amp_mode(args, rt.device) == "fp16" else None
 
-    start_epoch, step, best_val, best_epoch = 0, 0, math.inf, -1
-    depth_sum, depth_count = 0.0, 0.0
+    state = RunState()
     if ckpt is not None:
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
         if scaler is not None and ckpt.get("scaler"):
             scaler.load_state_dict(ckpt["scaler"])
-        start_epoch, step = int(ckpt["epoch"]), int(ckpt["step"])
-        best_val, best_epoch = float(ckpt["best_val"]), int(ckpt["best_epoch"])
-        depth_sum, depth_count = float(ckpt["train_depth_sum"]), float(ckpt["train_depth_count"])
+        state = RunState.from_checkpoint(ckpt)
         set_rng_state(ckpt["rng"])
         if rt.main:
             done = reconcile_best(Path(args.resume), ckpt, output_dir)
             if done:
                 rt.print(f"WARNING: {done}")
         rt.barrier()
-        rt.print(f"resumed {args.resume}: epoch {start_epoch}, step {step}, best val AbsRel {best_val:.4f}")
+        rt.print(f"resumed {args.resume}: epoch {state.epoch}, step {state.step}, best val AbsRel {state.best_val:.4f}")
         for line in _apply_resume_flags(args, ckpt.get("args") or {}, optimizer, scheduler):
             rt.print(line)
 
@@ -183,36 +179,12 @@ def train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None,
         f"process (preprocessing on the {'device' if args.preprocess == 'device' else 'workers'}, PNGs decoded by "
         f"{train_set.png_decoder}); output {output_dir}"
     )
-    logger = Logger(output_dir, rt, append=ckpt is not None, resume_step=step if ckpt is not None else None)
-
-    def checkpoint(epoch: int, val_metrics: Mapping[str, float]) -> dict[str, Any]:
-        return {
-            "format": CHECKPOINT_FORMAT,
-            "version": CHECKPOINT_VERSION,
-            "kind": "train",
-            "model_config": model.config.to_dict(),
-            "model": model.state_dict(),
-            "wrapper": hs.state_dict() if hs is not None else None,
-            "optimizer": optimizer.state_dict(),
-            "scheduler": scheduler.state_dict(),
-            "scaler": scaler.state_dict() if scaler is not None else None,
-            "epoch": epoch,
-            "step": step,
-            "best_val": best_val,
-            "best_epoch": best_epoch,
-            "val_metrics": dict(val_metrics),
-            "train_depth_sum": depth_sum,
-            "train_depth_count": depth_count,
-            "train_mean_depth": depth_sum / max(depth_count, 1.0),
-            "rng": rng_state(),
-            "args": saved_args(args),
-            "settings": settings_of(args),
-        }
+    logger = Logger(output_dir, rt, append=ckpt is not None, resume_step=state.step if ckpt is not None else None)
 
     told_terms = False
     lambdas = alignment_lambdas(args)
     try:
-        for epoch in range(start_epoch, args.epochs):
+        for epoch in range(state.epoch, args.epochs):
             net.train()
             sampler.set_epoch(epoch)
             train_set.set_epoch(epoch)
@@ -223,33 +195,24 @@ def train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None,
                 if index >= steps_per_epoch:
                     break
                 batch = device_batch(batch, args, rt.device)
-                with autocast(args, rt.device):
-                    losses = net(batch)
-                optimizer.zero_grad(set_to_none=True)
-                if scaler is not None:
-                    scaler.scale(losses["loss"]).backward()
-                    scaler.step(optimizer)
-                    scaler.update()
-                else:
-                    losses["loss"].backward()
-                    optimizer.step()
-                step += 1
+                losses = train_step(net, batch, optimizer, args, rt.device, scaler=scaler)
+                state.step += 1
                 with torch.no_grad():
                     valid = batch["depth"] > 1e-3
                     seen_depth += torch.stack([batch["depth"][valid].double().sum(), valid.sum().double()])
-                if step % args.log_every == 0 or index == steps_per_epoch - 1:
+                if state.step % args.log_every == 0 or index == steps_per_epoch - 1:
                     values = rt.mean({k: float(v.detach()) for k, v in losses.items()})
                     if not math.isfinite(values["loss"]):
-                        raise FloatingPointError(f"the training loss is {values['loss']} at step {step}")
+                        raise FloatingPointError(f"the training loss is {values['loss']} at step {state.step}")
                     share = alignment_share(values)
                     if share is not None:
                         values["align_share"] = share
-                    logger.log("train", step, {**values, "lr": lr}, epoch=epoch)
+                    logger.log("train", state.step, {**values, "lr": lr}, epoch=epoch)
                     if hasattr(bar, "set_postfix"):
                         bar.set_postfix(progress_fields(values))
                     if not told_terms:  # once a run: how large each term is, so that the lambdas can be set
                         told_terms = True
-                        rt.print(f"step {step}: {loss_terms(values, lambdas)}")
+                        rt.print(f"step {state.step}: {loss_terms(values, lambdas)}")
                         if share is not None and share < SMALL_ALIGNMENT_SHARE:
                             rt.print(
                                 f"WARNING: the alignment is {100 * share:.2g} % of the loss: next to the depth loss "
@@ -257,9 +220,10 @@ def train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None,
                                 "docs/usage.md, the lambdas against another task loss)"
                             )
             scheduler.step()
-            _check_finite_weights(net, step, epoch)
+            _check_finite_weights(net, state.step, epoch)
             epoch_sum, epoch_count = rt.sum(seen_depth.tolist())  # the mean-depth baseline sees every rank's data
-            depth_sum, depth_count = depth_sum + epoch_sum, depth_count + epoch_count
+            state.train_depth_sum += epoch_sum
+            state.train_depth_count += epoch_count
             rt.sync_buffers(model)  # BatchNorm statistics of rank 0 (the saved ones) for validation on every rank
 
             val = evaluate(
@@ -270,21 +234,22 @@ def train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None,
                 desc="val",
                 vis_prefix=output_dir / "vis" / f"val_e{epoch + 1:03d}",
             )["metrics"]
-            check_finite_metrics(val, f"the val metrics after epoch {epoch + 1} (step {step})")
-            logger.log("val", step, val, epoch=epoch)
-            improved = val["abs_rel"] < best_val
+            check_finite_metrics(val, f"the val metrics after epoch {epoch + 1} (step {state.step})")
+            logger.log("val", state.step, val, epoch=epoch)
+            improved = val["abs_rel"] < state.best_val
             if improved:
-                best_val, best_epoch = val["abs_rel"], epoch + 1
+                state.best_val, state.best_epoch = val["abs_rel"], epoch + 1
+            state.epoch, state.val_metrics = epoch + 1, dict(val)
             rt.print(
                 f"epoch {epoch + 1}/{args.epochs}: val AbsRel {val['abs_rel']:.4f} RMSE {val['rmse']:.3f}"
                 + (f" EPE {val['epe']:.3f}" if stereo else "")
-                + (" (best)" if improved else f" (best {best_val:.4f} at epoch {best_epoch})")
+                + (" (best)" if improved else f" (best {state.best_val:.4f} at epoch {state.best_epoch})")
             )
             if rt.main:
-                state = checkpoint(epoch + 1, val)
-                atomic_save(state, output_dir / "last.pt")
+                saved = train_checkpoint(state, model, hs, optimizer, scheduler, scaler, args)
+                atomic_save(saved, output_dir / "last.pt")
                 if improved:
-                    atomic_save(state, output_dir / "best.pt")
+                    atomic_save(saved, output_dir / "best.pt")
             rt.barrier()
     except BaseException:
         logger.close()
@@ -294,25 +259,24 @@ def train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None,
     best_path = output_dir / "best.pt"
     if best_path.is_file():
         best = load_checkpoint(best_path)
-        if int(best["epoch"]) != best_epoch:  # the run wrote both: another process changed best.pt
-            raise ValueError(f"{best_path} holds epoch {best['epoch']} but this run's best epoch is {best_epoch}")
+        if int(best["epoch"]) != state.best_epoch:  # the run wrote both: another process changed best.pt
+            raise ValueError(f"{best_path} holds epoch {best['epoch']} but this run's best epoch is {state.best_epoch}")
         model.load_state_dict(best["model"])
-        best_epoch = int(best["epoch"])
     else:
         rt.print("WARNING: no best.pt (validation never improved): testing the last weights")
     if hs is not None:
         hs.remove()
-    mean_depth = depth_sum / max(depth_count, 1.0)
+    mean_depth = state.train_mean_depth
     results, baselines = evaluate_tests(model, args, rt, root, mean_depth, output_dir / "vis")
     for split, values in results.items():
-        check_finite_metrics(values, f"the {split} metrics of the best epoch {best_epoch} (step {step})")
+        check_finite_metrics(values, f"the {split} metrics of the best epoch {state.best_epoch} (step {state.step})")
     if rt.main:
         atomic_save(
-            student_checkpoint(model, args, {"epoch": best_epoch, "train_mean_depth": mean_depth}),
+            student_checkpoint(model, args, {"epoch": state.best_epoch, "train_mean_depth": mean_depth}),
             output_dir / "student.pt",
         )
     for split, values in results.items():
-        logger.log(f"test_{split}" if not split.startswith("test") else split, step, values)
+        logger.log(f"test_{split}" if not split.startswith("test") else split, state.step, values)
     logger.close()
     report_results(args, rt, results, baselines, mean_depth, output_dir)
     return 0
