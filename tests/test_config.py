@@ -67,7 +67,7 @@ def test_bad_files_are_refused_with_what_is_wrong(tmp_path: Path) -> None:
         "mode: trinocular\n": "mode must be one of",
         "no-map: yes please\n": "switch",
         "img-size: 256\n": "list of 2",
-        "lr: fast\n": "could not convert|must be a number|invalid",
+        "lr: fast\n": "takes a number, got .fast.",
         "- 1\n- 2\n": "mapping",
     }
     for number, (text, message) in enumerate(cases.items()):
@@ -138,3 +138,36 @@ def test_every_bracketed_default_in_help_is_what_a_run_resolves_to(tmp_path: Pat
             assert same(text.removesuffix(", torch's default"), action.dest, mono), (action.dest, text)
         checked.append(action.dest)
     assert len(checked) == 24, checked  # every bracket that names a value was compared
+
+
+def test_config_values_get_the_command_lines_type_checks(tmp_path: Path) -> None:
+    """A float for an integer flag is refused as on the command line (at fc1e028 `epochs: 2.5` reached the training
+    and died in a TypeError, and `img-size: [32.7, 64]` became 32 without a word); integers and floats that the
+    command line takes still read as the same values."""
+    refused = {
+        "epochs: 2.5\n": r"--config: epochs: takes an integer, as --epochs on the command line does, got 2\.5",
+        "workers: 1.9\n": "workers: takes an integer",
+        "seed: 1.5\n": "seed: takes an integer",
+        "img-size: [32.7, 64]\n": r"img_size: takes an integer, as --img-size on the command line does, got 32\.7",
+        "epochs: true\n": r"epochs \(--epochs\) takes an integer, got True",
+        "lr: [1, 2]\n": r"lr \(--lr\) takes a number, got \[1, 2\]",
+    }
+    for number, (text, message) in enumerate(refused.items()):
+        path = tmp_path / f"bad{number}.yaml"
+        path.write_text(text)
+        with pytest.raises(ValueError, match=message):
+            parse_command_line(["--config", str(path)])
+    good = tmp_path / "good.yaml"
+    good.write_text("epochs: 3\nimg-size: [32, 64]\nlr: 1.0e-4\nlambda-map: 1\nlabelled-fraction: 0.0625\n")
+    args = parse_command_line(["--config", str(good)])
+    assert (args.epochs, args.img_size, args.lr, args.lambda_map) == (3, [32, 64], 1e-4, 1.0)
+    assert isinstance(args.lambda_map, float) and args.labelled_fraction == 0.0625
+
+
+def test_a_base_that_is_not_a_file_name_is_refused_with_what_it_takes(tmp_path: Path) -> None:
+    """`base: 5` (at fc1e028 a TypeError traceback from inside the reader) names what base takes."""
+    for number, text in enumerate(("base: 5\n", "base: [a.yaml, 3]\n", "base: {a: 1}\n")):
+        path = tmp_path / f"run{number}.yaml"
+        path.write_text(text)
+        with pytest.raises(ValueError, match=r"base must be a file name or a list of file names .* got "):
+            read_config_file(path)

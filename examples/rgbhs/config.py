@@ -260,9 +260,15 @@ def read_config_file(path: str | os.PathLike[str], _seen: tuple[Path, ...] = ())
         data = {}
     if not isinstance(data, dict):
         raise ValueError(f"--config {path}: expected a mapping of flag: value, got {type(data).__name__}")
-    bases = data.pop(BASE_KEY, None) or []
+    given = data.pop(BASE_KEY, None)
+    bases = [given] if isinstance(given, str) and given else given or []
+    if not isinstance(bases, list) or not all(isinstance(b, str) and b for b in bases):
+        raise ValueError(
+            f"--config {path}: {BASE_KEY} must be a file name or a list of file names (relative to this file, e.g. "
+            f"'{BASE_KEY}: paper.yaml'), got {given!r}"
+        )
     merged: dict[str, Any] = {}
-    for base in [bases] if isinstance(bases, str) else list(bases):
+    for base in bases:
         merged.update(read_config_file(path.parent / base, (*_seen, path)))
     merged.update({str(k).replace("-", "_"): v for k, v in data.items()})
     return merged
@@ -300,17 +306,24 @@ def _config_value(action: argparse.Action, key: str, value: Any) -> Any:
 
 
 def _converted(action: argparse.Action, key: str, value: Any) -> Any:
-    if isinstance(value, str) and action.type is not None:
+    """One value of ``key`` as the command line would give it. A number or a string goes through the flag's own
+    ``type`` as its text, so that the file gets the command line's checks (``epochs: 2.5`` is refused as
+    ``--epochs 2.5`` is, never truncated or passed on as a float); a float's text reads back as the same float."""
+    flag = "--" + key.replace("_", "-")
+    numeric = action.type in (int, float)
+    if isinstance(value, bool) or not isinstance(value, (str, int, float)):
+        if numeric:  # a bool is an int to Python, not a number of a flag
+            kind = "an integer" if action.type is int else "a number"
+            raise ValueError(f"--config: {key} ({flag}) takes {kind}, got {value!r}")
+    elif action.type is not None:
         try:
-            value = action.type(value)
+            value = action.type(value if isinstance(value, str) else str(value))
         except (argparse.ArgumentTypeError, ValueError, TypeError) as error:
+            if action.type is int:
+                error = f"takes an integer, as {flag} on the command line does, got {value!r}"
+            elif action.type is float:
+                error = f"takes a number, got {value!r}"
             raise ValueError(f"--config: {key}: {error}") from None
-    elif action.type is Path and value is not None:
-        value = Path(str(value))
-    elif action.type in (int, float) and not (isinstance(value, (int, float)) and not isinstance(value, bool)):
-        raise ValueError(f"--config: {key} must be a number, got {value!r}")
-    if action.type is float:
-        value = float(value)
     if action.choices is not None and value not in action.choices:
         raise ValueError(f"--config: {key} must be one of {list(action.choices)}, got {value!r}")
     return value
