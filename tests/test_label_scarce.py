@@ -67,6 +67,16 @@ def test_labelled_frames_file(tmp_path: Path) -> None:
         labelled_indices(_args(labelled_frames=listed), samples)
 
 
+def test_a_labelled_frames_file_with_a_byte_order_mark_reads_as_without(tmp_path: Path) -> None:
+    """A file saved as UTF-8 with a BOM (Windows editors) names the same frames: at fc1e028 the mark stayed on the
+    first sequence name, and the run stopped with "not in the train split" beside an identical-looking name."""
+    samples = [("_seqA", "000000"), ("_seqA", "000001"), ("_seqB", "000000")]
+    listed = tmp_path / "labelled.txt"
+    listed.write_bytes("_seqA 000001\n_seqB 000000\n".encode("utf-8-sig"))
+    assert listed.read_bytes().startswith(b"\xef\xbb\xbf")
+    assert labelled_indices(_args(labelled_frames=listed), samples) == [1, 2]
+
+
 def test_flags_are_checked(tmp_path: Path) -> None:
     listed = tmp_path / "l.txt"
     listed.write_text("_s 000000\n")
@@ -84,8 +94,8 @@ def test_flags_are_checked(tmp_path: Path) -> None:
     config.write_text('synthetic: true\nlabelled-fraction: "1/16"\n')
     assert cli.resolve_args(cli.parse_command_line(["--config", str(config)])).labelled_fraction == 0.0625
     config.write_text("synthetic: true\nlabelled-fraction: 2.0\n")
-    with pytest.raises(ValueError, match=r"--labelled-fraction must be in \(0, 1\]"):
-        cli.resolve_args(cli.parse_command_line(["--config", str(config)]))
+    with pytest.raises(ValueError, match=r"--config: labelled_fraction: expected a fraction in \(0, 1\]"):
+        cli.resolve_args(cli.parse_command_line(["--config", str(config)]))  # the flag's own check, as typed
     config.write_text(f"synthetic: true\nlabelled-frames: {listed}\n")
     assert cli.resolve_args(cli.parse_command_line(["--config", str(config)])).labelled_frames == listed
 

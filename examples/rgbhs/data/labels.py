@@ -46,7 +46,9 @@ def labelled_indices(args: argparse.Namespace, samples: Sequence[tuple[str, str]
         return [(j * n) // count for j in range(count)]
     index = {sample: i for i, sample in enumerate(samples)}
     chosen, unknown = set(), []
-    for number, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), 1):
+    # utf-8-sig: a file saved by an editor that writes a byte-order mark reads as the same names (with "utf-8" the
+    # mark would stay glued to the first sequence name, which then matches no frame)
+    for number, line in enumerate(Path(path).read_text(encoding="utf-8-sig").splitlines(), 1):
         text = line.split("#", 1)[0].strip()
         if not text:
             continue
