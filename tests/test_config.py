@@ -28,7 +28,7 @@ ROWS = {
     "t5_with_verification.yaml": ["--mode", "stereo"],
     "t2_clean_mono.yaml": ["--depth-folder", "SET_THE_CLEAN_DEPTH_FOLDER"],
 }
-IGNORED = {"config", "explicit", "output_dir", "teacher_backbone"}
+IGNORED = {"config", "explicit", "from_config", "output_dir", "teacher_backbone"}
 
 
 def _resolved(argv: list[str]) -> dict:
@@ -89,7 +89,8 @@ def test_the_resolved_configuration_reads_back_as_the_same_run(tmp_path: Path) -
     written = tmp_path / "config.yaml"
     write_resolved_config(args, build_parser(), written)
     again = resolve_args(parse_command_line(["--config", str(written)]))
-    skip = {"config", "explicit"}
+    # not recorded: the folder (the file's own; issue 25 S2) and which flags came from a file rather than typed
+    skip = {"config", "explicit", "from_config", "output_dir"}
     assert {k: v for k, v in vars(again).items() if k not in skip} == {
         k: v for k, v in vars(args).items() if k not in skip
     }

@@ -153,7 +153,8 @@ def test_mono_outputs_and_table(mono_run: dict) -> None:
         assert (out / name).is_file(), name
     # The resolved configuration beside the run reads back as the same run (with --synthetic's choices in it).
     again = cli.resolve_args(cli.parse_command_line(["--config", str(out / "config.yaml")]))
-    assert again.synthetic is True and again.img_size == (32, 64) and again.output_dir == out
+    # not its folder: a run made from the file writes where its own --output-dir says (issue 25 S2)
+    assert again.synthetic is True and again.img_size == (32, 64) and again.output_dir is None
     assert again.teacher_kwargs == json.loads(TEACHER_KWARGS)
     assert list((out / "vis").glob("val_e001_*.png")) and list((out / "vis").glob("test_night_*.png"))
     metrics = json.loads((out / "metrics.json").read_text())
@@ -861,6 +862,22 @@ def test_the_training_step_frees_the_gradients_and_trains_as_the_loop_did() -> N
     ref_hs.remove()
     for (name, got), want in zip(net.state_dict().items(), ref.state_dict().values(), strict=True):
         assert torch.equal(got, want), name
+
+
+def test_a_run_is_replaced_only_by_itself_or_with_overwrite(mono_run: dict, tmp_path: Path) -> None:
+    """`--config <run>/config.yaml --lr 0.002` into that run's folder stops before anything is trained or written
+    (at fc1e028 it trained into the folder and replaced student.pt, best.pt, last.pt, metrics.json, exit 0); the same
+    command twice into one folder reruns the run (the README's main job, run again)."""
+    out = mono_run["out"]
+    before = {name: (out / name).read_bytes() for name in ("student.pt", "metrics.json", "config.yaml")}
+    with pytest.raises(ValueError, match=r"holds another run \(student.pt, metrics.json, best.pt, last.pt; lr 0.0005 "):
+        run(["--config", str(out / "config.yaml"), "--lr", "0.002", "--output-dir", str(out)])
+    assert {name: (out / name).read_bytes() for name in before} == before
+    argv = ["--synthetic", *common(mono_run["root"], tmp_path / "again", "--no-distill")]
+    with pytest.MonkeyPatch.context() as mp_:
+        mp_.setattr(prepare, "SYNTHETIC_FRAMES", TINY_FRAMES)
+        run(argv)
+        assert "holds a run of this same configuration: running it again replaces its files" in run(argv)
 
 
 def test_the_loop_frees_the_previous_steps_gradients_before_the_next_forward(

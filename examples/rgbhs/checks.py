@@ -16,8 +16,10 @@ from thermo_distill.functional import MIN_TEMPERATURE
 
 
 def check_resume_flags(args: argparse.Namespace, saved: Mapping[str, Any]) -> None:
-    """Refuse, with --resume, flags that would silently not apply (the architecture, --weights)."""
-    if args.weights is not None:
+    """Refuse, with --resume, flags that would silently not apply (the architecture, --weights). ``--weights`` set
+    by a --config file (a run's own config.yaml records it) is not refused: the user did not ask for it, and a
+    resumed student's weights come from the checkpoint whatever it says."""
+    if args.weights is not None and "weights" not in getattr(args, "from_config", ()):
         raise ValueError(
             f"--weights {args.weights} with --resume: the student's weights come from {args.resume}; "
             "to start a new run from an encoder checkpoint, leave out --resume"

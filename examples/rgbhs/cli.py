@@ -91,6 +91,21 @@ def _show_defaults(parser: argparse.ArgumentParser) -> None:
         action.help = action.help[: mark.start()] + f"[{_shown(table[action.dest], mark.group(1) or '')}]"
 
 
+def _add_opposites(parser: argparse.ArgumentParser) -> None:
+    """Give every switch its opposite (``--no-distill`` / ``--distill``, ``--synthetic`` / ``--no-synthetic``): the
+    same dest set to False, so that a switch a --config file turns on can be turned off on the command line (a flag
+    overrides the file; a switch that only sets True could not). Both default to None: neither given, the file's
+    value or the run's default applies."""
+    for action in list(parser._actions):
+        if not isinstance(action, argparse._StoreTrueAction):
+            continue
+        flag = action.option_strings[0]
+        opposite = "--" + flag[5:] if flag.startswith("--no-") else "--no-" + flag[2:]
+        action.container.add_argument(
+            opposite, dest=action.dest, action="store_false", default=None, help=f"the opposite of {flag}"
+        )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command line; every flag whose default depends on --synthetic/--mode/--resume parses to None."""
     p = argparse.ArgumentParser(
@@ -288,6 +303,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g = p.add_argument_group("evaluation and output")
     g.add_argument("--output-dir", type=Path, default=None, help="[runs/ms2_<mode> or runs/synthetic_<mode>]")
+    g.add_argument(
+        "--overwrite",
+        action="store_true",
+        default=None,
+        help="train into an --output-dir that holds another run (its student.pt, metrics.json, best.pt, last.pt) "
+        "and replace it; without it such a folder is refused, unless its config.yaml is this run's (a rerun). "
+        "Command line only, never read from a --config file",
+    )
     g.add_argument("--median-scaling", action="store_true", default=None, help="per-image median scaling")
     g.add_argument("--resume", type=Path, default=None, help="continue a run exactly from its last.pt (or best.pt)")
     g.add_argument("--eval-only", action="store_true", default=None, help="evaluate --checkpoint on the test sets")
@@ -303,6 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-onnx", action="store_true", default=None, help="--profile: skip the ONNX export and its CPU timing"
     )
     g.add_argument("--num-vis", type=int, default=None, help="PNGs saved per evaluated split [DEFAULT]")
+    _add_opposites(p)
     _show_defaults(p)
     return p
 
@@ -312,7 +336,10 @@ def parse_command_line(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.config is not None:
+        typed = {k for k, v in vars(args).items() if v is not None}
         apply_config(args, parser, read_config_file(args.config))
+        # what the file set, not the user: --resume refuses flags typed with it, not those of a run's config.yaml
+        args.from_config = sorted(k for k, v in vars(args).items() if v is not None and k not in typed)
     return args
 
 
@@ -324,7 +351,7 @@ def resolve_args(args: argparse.Namespace, saved: Mapping[str, Any] | None = Non
         ValueError: a flag value or a combination of flags that cannot work.
     """
     out = argparse.Namespace(**vars(args))
-    out.explicit = sorted(k for k, v in vars(args).items() if v is not None)
+    out.explicit = sorted(k for k, v in vars(args).items() if v is not None and k != "from_config")
     if saved and getattr(args, "resume", None) is not None:
         check_resume_flags(out, saved)
     if saved:

@@ -224,7 +224,7 @@ def alignment_lambdas(args: argparse.Namespace) -> dict[str, float]:
 # --config files
 # ======================================================================================================================
 BASE_KEY = "base"  # a config file's parent(s), paths relative to the file; the file's own keys win
-_NOT_CONFIGURABLE = ("config",)
+_NOT_CONFIGURABLE = ("config", "overwrite")  # --overwrite: typed for one run, never read from a file
 
 
 def read_config_file(path: str | os.PathLike[str], _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
@@ -278,7 +278,15 @@ def apply_config(args: argparse.Namespace, parser: argparse.ArgumentParser, conf
     """Set every flag of ``config`` that the command line did not give (flags override the file), converted and
     checked as the parser would: the flag must exist, choices hold, ``type`` is applied to strings, ``nargs`` flags
     take lists, switches take true/false."""
-    actions = {a.dest: a for a in parser._actions if a.dest not in ("help", *_NOT_CONFIGURABLE)}
+    actions: dict[str, argparse.Action] = {}
+    for action in parser._actions:  # a switch and its opposite share a dest: the first, the switch, is the key's
+        if action.dest not in ("help", *_NOT_CONFIGURABLE):
+            actions.setdefault(action.dest, action)
+    if "overwrite" in config:
+        raise ValueError(
+            "--config: overwrite is not read from a file (a file reused for another run would replace runs by "
+            "itself): pass --overwrite on the command line"
+        )
     unknown = sorted(set(config) - set(actions))
     if unknown:
         raise ValueError(
@@ -319,19 +327,27 @@ def _converted(action: argparse.Action, key: str, value: Any) -> Any:
         try:
             value = action.type(value if isinstance(value, str) else str(value))
         except (argparse.ArgumentTypeError, ValueError, TypeError) as error:
+            message = str(error)
             if action.type is int:
-                error = f"takes an integer, as {flag} on the command line does, got {value!r}"
+                message = f"takes an integer, as {flag} on the command line does, got {value!r}"
             elif action.type is float:
-                error = f"takes a number, got {value!r}"
-            raise ValueError(f"--config: {key}: {error}") from None
+                message = f"takes a number, got {value!r}"
+            raise ValueError(f"--config: {key}: {message}") from None
     if action.choices is not None and value not in action.choices:
         raise ValueError(f"--config: {key} must be one of {list(action.choices)}, got {value!r}")
     return value
 
 
-def write_resolved_config(args: argparse.Namespace, parser: argparse.ArgumentParser, path: Path) -> None:
-    """Write every flag of a resolved run to ``path`` (YAML), readable again with ``--config``."""
-    import yaml
+# Not recorded in a resolved config.yaml: where the run lives (the file's own folder) is no property of what it
+# trains, and a run made again from the file (its header says how) would otherwise write into, and replace, the run
+# it was read from. A hand-written config may still name an output-dir.
+_NOT_RECORDED = ("output_dir",)
+# What a training run writes into --output-dir that another run must not replace without --overwrite.
+RUN_FILES = ("student.pt", "metrics.json", "best.pt", "last.pt")
+
+
+def resolved_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> dict[str, Any]:
+    """Every configurable flag of a resolved run (``--output-dir`` aside), by flag name, as YAML writes it."""
 
     def plain(value: Any) -> Any:
         if isinstance(value, Path):
@@ -340,10 +356,53 @@ def write_resolved_config(args: argparse.Namespace, parser: argparse.ArgumentPar
             return [plain(v) for v in value]
         return value
 
-    dests = [a.dest for a in parser._actions if a.dest not in ("help", *_NOT_CONFIGURABLE)]
-    values = {k.replace("_", "-"): plain(getattr(args, k, None)) for k in dests}
+    skip = ("help", *_NOT_CONFIGURABLE, *_NOT_RECORDED)
+    dests = dict.fromkeys(a.dest for a in parser._actions if a.dest not in skip)  # a switch's opposite: one key
+    return {k.replace("_", "-"): plain(getattr(args, k, None)) for k in dests}
+
+
+def write_resolved_config(args: argparse.Namespace, parser: argparse.ArgumentParser, path: Path) -> None:
+    """Write every flag of a resolved run to ``path`` (YAML), readable again with ``--config``."""
+    import yaml
+
     header = (
-        "# The resolved configuration of this run (every flag of train_ms2.py, given or default).\n"
-        f"# Again: python examples/train_ms2.py --config {path}\n"
+        "# The resolved configuration of this run (every flag of train_ms2.py, given or default; not --output-dir,\n"
+        "# this file's folder: a run made from it writes where its own --output-dir says).\n"
+        f"# Again: python examples/train_ms2.py --config {path} --output-dir NEW_FOLDER\n"
     )
+    values = resolved_config(args, parser)
     path.write_text(header + yaml.safe_dump(values, sort_keys=False, default_flow_style=None), encoding="utf-8")
+
+
+def check_output_dir(args: argparse.Namespace, parser: argparse.ArgumentParser, output_dir: Path) -> str | None:
+    """Before a new training run writes into ``output_dir``: refuse a folder that holds another run's files
+    (:data:`RUN_FILES`) unless ``--overwrite`` is given. The same configuration again (its ``config.yaml`` equal to
+    this run's) reruns that run and replaces it with what it gave: allowed, and the returned line says so.
+
+    Raises:
+        ValueError: the folder holds a run of another (or an unknown) configuration, with what differs and the
+            flags that proceed (``--output-dir``, ``--resume``, ``--overwrite``).
+    """
+    present = [name for name in RUN_FILES if (output_dir / name).is_file()]
+    if not present or getattr(args, "overwrite", None):
+        return f"--overwrite: replacing the run in {output_dir} ({', '.join(present)})" if present else None
+    import yaml
+
+    previous, differ = output_dir / "config.yaml", ["its config.yaml is missing"]
+    if previous.is_file():
+        try:
+            theirs = yaml.safe_load(previous.read_text(encoding="utf-8")) or {}
+        except yaml.YAMLError:
+            theirs = {}
+        theirs = {str(k).replace("_", "-"): v for k, v in dict(theirs).items() if k not in ("output-dir", "output_dir")}
+        ours = yaml.safe_load(yaml.safe_dump(resolved_config(args, parser)))  # as it would read back
+        keys = sorted(set(ours) | set(theirs))
+        differ = [f"{k} {theirs.get(k)!r} there, {ours.get(k)!r} here" for k in keys if ours.get(k) != theirs.get(k)]
+    if not differ:
+        return f"{output_dir} holds a run of this same configuration: running it again replaces its files"
+    more = f" and {len(differ) - 4} more" if len(differ) > 4 else ""
+    raise ValueError(
+        f"--output-dir {output_dir} holds another run ({', '.join(present)}; {'; '.join(differ[:4])}{more}): this "
+        f"run would overwrite it. Give this run a folder of its own (--output-dir NEW_FOLDER), continue that run "
+        f"(--resume {output_dir / 'last.pt'}), or pass --overwrite to replace it"
+    )

@@ -31,7 +31,7 @@ _NOT_TRAINING = frozenset(
     {
         "config", "data_root", "data_cache", "teacher_cache", "rebuild_teacher", "no_comparison", "output_dir",
         "workers", "preprocess", "log_every", "num_vis", "seed", "resume", "checkpoint", "eval_only", "profile",
-        "no_onnx", "explicit", "weights", "teacher_weights", "labelled_fraction",
+        "no_onnx", "overwrite", "explicit", "from_config", "weights", "teacher_weights", "labelled_fraction",
     }
 )  # fmt: skip
 

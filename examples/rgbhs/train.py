@@ -23,7 +23,7 @@ from rgbhs.checkpoint import (
     train_checkpoint,
 )
 from rgbhs.cli import build_parser
-from rgbhs.config import alignment_lambdas, write_resolved_config
+from rgbhs.config import alignment_lambdas, check_output_dir, write_resolved_config
 from rgbhs.data.labels import LabelledSubset, labelled_indices
 from rgbhs.data.loader import device_batch, make_dataset, make_loader
 from rgbhs.evaluate import check_finite_metrics, check_has_ground_truth, evaluate, evaluate_tests
@@ -106,6 +106,11 @@ def train(args: argparse.Namespace, rt: Runtime, ckpt: Mapping[str, Any] | None,
         warning = random_init_warning(args)
         if warning:
             rt.print(warning)
+    if ckpt is None:  # a new run: never over another one without --overwrite (a resumed run continues its own)
+        note = check_output_dir(args, build_parser(), output_dir)
+        if note:
+            rt.print(note)
+    rt.barrier()  # every rank has looked at the folder before rank 0 writes into it
     if rt.main:
         write_resolved_config(args, build_parser(), output_dir / "config.yaml")
 
