@@ -311,6 +311,7 @@ SIGNATURES = {
         ("name", "POSITIONAL_OR_KEYWORD", "None"),
         ("skipped", "POSITIONAL_OR_KEYWORD", "<factory>"),
         ("compiled", "POSITIONAL_OR_KEYWORD", "False"),
+        ("encoders", "POSITIONAL_OR_KEYWORD", "<factory>"),  # added after fc1e028 (issue 25 S5), with a default
     ],
     "thermo_distill.weights.WeightsError": [
         ("args", "VAR_POSITIONAL", "<class 'inspect._empty'>"),
@@ -322,6 +323,7 @@ SIGNATURES = {
         ("strict", "KEYWORD_ONLY", "True"),
         ("prefix", "KEYWORD_ONLY", "None"),
         ("verbose", "KEYWORD_ONLY", "False"),
+        ("prefer_prefix", "KEYWORD_ONLY", "None"),  # added after fc1e028 (issue 25 S5), keyword-only
     ],
     "thermo_distill.weights.read_checkpoint": [("path", "POSITIONAL_OR_KEYWORD", "<class 'inspect._empty'>")],
     "thermo_distill.weights.safe_torch_load": [

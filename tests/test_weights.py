@@ -470,3 +470,49 @@ def test_meta_dinov2_layout(arch, tmp_path, capsys, one_thread):
     with capsys.disabled():
         print(f"\nmeta-dinov2 -> {arch}: max |diff| {diff:.3g}")
     assert diff < TOL
+
+
+def test_a_file_of_two_encoders_loads_the_one_asked_for_never_the_first_found(tmp_path, capsys, one_thread):
+    """A distillation run's own file (student.* and teacher.*, two different encoders): without a prefix the loader
+    refuses to guess (at fc1e028 it took student. for any flag, so --teacher-weights gave the teacher the student's
+    weights); prefix= or prefer_prefix= picks one, and the report line says the file holds both. In train_ms2.py
+    --teacher-weights takes teacher., --weights takes student., each said; --*-prefix picks another."""
+    student, teacher = build_mscrf("tiny", img_size=(32, 64)), build_mscrf("tiny", img_size=(32, 64))
+    _randomize(teacher.encoder, 7)
+    both = {"student." + k: v for k, v in student.encoder.state_dict().items()}
+    both |= {"teacher." + k: v for k, v in teacher.encoder.state_dict().items()}
+    path = tmp_path / "run_encoders.pt"
+    torch.save(both, path)
+
+    def same(a: torch.nn.Module, b: torch.nn.Module) -> bool:
+        return all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True))
+
+    fresh = build_mscrf("tiny", img_size=(32, 64)).encoder
+    with pytest.raises(WeightsError, match=r"holds 2 encoders, under the prefixes \['student.', 'teacher.'\]: which"):
+        load_encoder_weights(fresh, path)
+    report = load_encoder_weights(fresh, path, prefer_prefix="teacher.")
+    assert same(fresh, teacher.encoder) and report.prefix == "teacher."
+    assert report.encoders == ["student.", "teacher."] and "(the file holds 2 encoders: 'student.', 'teacher.')" in str(
+        report
+    )
+    assert load_encoder_weights(fresh, path, prefix="student.", prefer_prefix="teacher.").prefix == "student."
+    assert same(fresh, student.encoder)
+    one = tmp_path / "one.pt"  # a file of one encoder loads it whatever prefer_prefix says
+    torch.save({"student." + k: v for k, v in student.encoder.state_dict().items()}, one)
+    assert load_encoder_weights(fresh, one, prefer_prefix="teacher.").encoders == []
+
+    args = cli.resolve_args(
+        cli.build_parser().parse_args(
+            ["--synthetic", "--preset", "tiny", "--img-size", "32", "64", "--weights", str(path)]
+            + ["--teacher-weights", str(path)]
+        )
+    )
+    capsys.readouterr()
+    model = build.build_student(args)
+    rgb = build.build_teacher(args, model.config)
+    out = capsys.readouterr().out
+    assert same(model.encoder, student.encoder) and same(rgb, teacher.encoder)
+    assert (
+        "--teacher-weights: took the encoder under 'teacher.', the one --teacher-weights takes from a file of " in out
+    )
+    assert "--weights: took the encoder under 'student.'" in out and "--teacher-weights-prefix PREFIX picks" in out

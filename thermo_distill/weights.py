@@ -22,7 +22,9 @@ Files: ``.safetensors`` (sharded ones through ``model.safetensors.index.json``),
 ``pytorch_model.bin``, then a single ``*.pth``/``*.pt``/``*.ckpt`` inside; the file found is named in the report).
 Containers: the state_dict may sit under ``state_dict`` (Lightning), ``model``, ``module``, ``model_ema``, ``teacher``
 / ``student`` keys, and its encoder under a key prefix (``model.encoder.``, ``encoder.``, ``pretrained.``,
-``module.``, ``backbone.``...): detected, or given with ``prefix=``. Keys of a ``torch.compile``-d model
+``module.``, ``backbone.``...): detected, or given with ``prefix=``. A file holding more than one encoder
+(``student.*`` and ``teacher.*``) is never read by taking the first found: ``prefix=`` or ``prefer_prefix=`` says
+which, else :class:`WeightsError` names the prefixes. Keys of a ``torch.compile``-d model
 (``_orig_mod.`` anywhere in the path, e.g. ``module._orig_mod.encoder.``) are read as the uncompiled model's.
 
 Strict by default (why: a partial load trains a random encoder and still prints results): every tensor of the
@@ -68,6 +70,8 @@ class EncoderLoadReport:
         prefix: the key prefix stripped ('' for none); ``name``: the checkpoint's own name where it has one.
         skipped: file tensors not loaded on purpose (zero, pretraining-only, recomputed), with the reason.
         compiled: the keys held ``_orig_mod.`` components (a ``torch.compile``-d model's state_dict), removed.
+        encoders: the prefixes of every encoder of the file when it holds more than one (``prefix`` is the one
+            loaded); empty for a file of one encoder.
     """
 
     path: str
@@ -80,6 +84,7 @@ class EncoderLoadReport:
     name: str | None = None
     skipped: dict[str, str] = field(default_factory=dict)
     compiled: bool = False
+    encoders: list[str] = field(default_factory=list)
 
     @property
     def partial(self) -> bool:
@@ -93,6 +98,8 @@ class EncoderLoadReport:
             text += ", torch.compile keys (_orig_mod.)"
         if self.prefix:
             text += f", prefix {self.prefix!r}"
+        if len(self.encoders) > 1:
+            text += f" (the file holds {len(self.encoders)} encoders: {', '.join(map(repr, self.encoders))})"
         text += f", {self.loaded}/{self.expected} tensors loaded"
         if self.skipped:
             text += f", {len(self.skipped)} unused file tensors skipped ({_reasons(self.skipped)})"
@@ -138,9 +145,33 @@ def _strip(state: Mapping[str, Tensor], prefix: str) -> dict[str, Tensor]:
     return {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
 
 
+def _encoders(state: dict[str, Tensor], own: Mapping[str, Tensor]) -> list[tuple[str, dict[str, Tensor], str]]:
+    """Every encoder of the file: (prefix, its tensors, format) under each detected prefix ('' first, then
+    :data:`PREFIXES` and their pairs, in that order), one entry per set of keys (a prefix whose keys overlap an
+    earlier one's is the same encoder seen through a shorter or longer prefix)."""
+    candidates = [""]
+    for first in PREFIXES:
+        candidates.append(first)
+        candidates.extend(first + second for second in PREFIXES if second != first)
+    found: list[tuple[str, dict[str, Tensor], str]] = []
+    taken: set[str] = set()
+    for candidate in candidates:
+        sub = _strip(state, candidate) if candidate else state
+        if not sub or (kind := detect(sub, own)) is None:
+            continue
+        keys = {candidate + k for k in sub}
+        if keys & taken:
+            continue
+        found.append((candidate, sub, kind))
+        taken |= keys
+    return found
+
+
 def _choose_prefix(
-    state: dict[str, Tensor], own: Mapping[str, Tensor], prefix: str | None, path: Path
-) -> tuple[dict[str, Tensor], str, str]:
+    state: dict[str, Tensor], own: Mapping[str, Tensor], prefix: str | None, path: Path, prefer: str | None
+) -> tuple[dict[str, Tensor], str, str, tuple[str, ...]]:
+    """(the encoder's tensors, its prefix, its format, the prefixes of every encoder of the file when it holds
+    more than one)."""
     if prefix is not None:
         sub = _strip(state, prefix)
         if not sub:
@@ -148,24 +179,38 @@ def _choose_prefix(
         found = detect(sub, own)
         if found is None:
             raise WeightsError(f"{path}: the keys under {prefix!r} are no known encoder layout ({list(sub)[:3]})")
-        return sub, prefix, found
-    candidates = [""]
-    for first in PREFIXES:
-        candidates.append(first)
-        candidates.extend(first + second for second in PREFIXES if second != first)
-    for candidate in candidates:
-        sub = _strip(state, candidate) if candidate else state
-        if sub and (found := detect(sub, own)) is not None:
-            return sub, candidate, found
-    raise WeightsError(
-        f"{path}: no known encoder layout (timm, Meta DINOv2/DINOv3, Hugging Face DINOv2/DINOv3ViT) under any "
-        f"prefix {['', *PREFIXES]}: checkpoint keys such as {list(state)[:3]}, encoder keys such as {list(own)[:3]}. "
-        "Pass prefix= (the CLI detects only these prefixes)"
-    )
+        others = tuple(p for p, _, _ in _encoders(state, own))
+        return sub, prefix, found, others if len(others) > 1 else ()
+    encoders = _encoders(state, own)
+    if not encoders:
+        raise WeightsError(
+            f"{path}: no known encoder layout (timm, Meta DINOv2/DINOv3, Hugging Face DINOv2/DINOv3ViT) under any "
+            f"prefix {['', *PREFIXES]}: checkpoint keys such as {list(state)[:3]}, encoder keys such as "
+            f"{list(own)[:3]}. Pass prefix= (the CLI detects only these prefixes)"
+        )
+    if len(encoders) == 1:
+        return encoders[0][1], encoders[0][0], encoders[0][2], ()
+    # More than one encoder (a distillation run's student.* and teacher.*): which one is meant is the caller's
+    # to say; taking the first of a fixed list would load the other network without a word.
+    names = tuple(p for p, _, _ in encoders)
+    chosen = next((e for e in encoders if prefer is not None and e[0] == prefer), None)
+    if chosen is None:
+        raise WeightsError(
+            f"{path}: the file holds {len(encoders)} encoders, under the prefixes {list(names)}: which one to load "
+            "cannot be told from the file. Pass prefix= one of them (train_ms2.py: --weights-prefix / "
+            "--teacher-weights-prefix)"
+        )
+    return chosen[1], chosen[0], chosen[2], names
 
 
 def load_encoder_weights(
-    encoder: nn.Module, path: str | Path, *, strict: bool = True, prefix: str | None = None, verbose: bool = False
+    encoder: nn.Module,
+    path: str | Path,
+    *,
+    strict: bool = True,
+    prefix: str | None = None,
+    verbose: bool = False,
+    prefer_prefix: str | None = None,
 ) -> EncoderLoadReport:
     """Load a local weights file (or directory) into a timm encoder, exactly; see the module docstring.
 
@@ -174,8 +219,13 @@ def load_encoder_weights(
         path: a file (``.safetensors``, ``.pth``, ``.pt``, ``.bin``, ``.ckpt``) or a directory holding one.
         strict: every encoder tensor must come from the file and every unused file tensor must be exactly zero
             (else :class:`WeightsError`); ``False`` loads what matches and reports the rest in the result.
-        prefix: the key prefix of the encoder in a training checkpoint (default: detected).
+        prefix: the key prefix of the encoder in a training checkpoint (default: detected). A file that holds
+            more than one encoder (``student.*`` and ``teacher.*`` of a distillation run) needs it, or
+            ``prefer_prefix``: it is never guessed (:class:`WeightsError` naming the prefixes found).
         verbose: print the report line (the CLI does).
+        prefer_prefix: without ``prefix``, the encoder to take when the file holds more than one and one of them
+            sits under this prefix (e.g. ``"teacher."`` for a teacher's weights); a file of one encoder loads it
+            whatever its prefix. The report's ``encoders`` lists them all, and its line says which was taken.
 
     Returns:
         :class:`EncoderLoadReport` (``str()`` of it is the one-line summary).
@@ -194,7 +244,7 @@ def load_encoder_weights(
     if prefix is not None:
         prefix = _COMPILE_COMPONENT.sub("", prefix)
     own = encoder.state_dict()
-    sub, used_prefix, kind = _choose_prefix(state, own, prefix, file)
+    sub, used_prefix, kind, encoders = _choose_prefix(state, own, prefix, file, prefer_prefix)
     builder = Builder(sub, own, bool(getattr(encoder, "no_embed_class", False)))
     skipped = convert(builder, kind, encoder, file)
     if builder.pending_cls_pos is not None and "cls_token" in builder.out:
@@ -237,6 +287,7 @@ def load_encoder_weights(
         name=name,
         skipped=skipped,
         compiled=compiled,
+        encoders=list(encoders),
     )
     if strict and report.partial:
         raise WeightsError(

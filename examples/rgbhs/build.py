@@ -36,17 +36,29 @@ def model_config(args: argparse.Namespace) -> MSCRFConfig:
     return MSCRFConfig.preset(args.preset, **overrides)
 
 
+# The prefix each weights flag takes when a file holds more than one encoder (a distillation run's own file).
+_FLAG_ENCODER = {"--weights": "student.", "--teacher-weights": "teacher."}
+
+
 def _load_weights(encoder: nn.Module, path: Path, flag: str, args: argparse.Namespace) -> EncoderLoadReport:
     """The strict loader with the flag's name in its errors; one printed line per file (rank 0), and a warning
     with the counts when --allow-partial-weights let a partial load through."""
     allow = bool(getattr(args, "allow_partial_weights", False))
     prefix = getattr(args, flag[2:].replace("-", "_") + "_prefix", None)
+    # A file of a distillation run holds both encoders: the flag says which one it wants (never the first found).
+    prefer = _FLAG_ENCODER[flag]
     try:
-        report = load_encoder_weights(encoder, path, strict=not allow, prefix=prefix)
+        report = load_encoder_weights(encoder, path, strict=not allow, prefix=prefix, prefer_prefix=prefer)
     except (ValueError, FileNotFoundError) as error:
         raise type(error)(f"{flag}: {error}") from None
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"{flag}: {report}", flush=True)
+        if prefix is None and len(report.encoders) > 1:
+            print(
+                f"{flag}: took the encoder under {report.prefix!r}, the one {flag} takes from a file of several "
+                f"({flag}-prefix PREFIX picks another)",
+                flush=True,
+            )
         if report.partial:
             print(
                 f"WARNING: {flag} loaded only {report.loaded}/{report.expected} encoder tensors "
