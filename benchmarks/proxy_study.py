@@ -234,7 +234,7 @@ def train_one(
         k: [statistics.fmean(h[k] for h in history[:tenth]), statistics.fmean(h[k] for h in history[-tenth:])]
         for k in history[0]
     }
-    teacher_enc = build.build_teacher(args, model.config) if not distill else hs._teacher  # noqa: SLF001
+    teacher_enc = build.build_teacher(args, model.config) if not distill else hs.teacher
     return {
         "condition": condition,
         "fraction": fraction,
