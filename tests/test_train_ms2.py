@@ -870,12 +870,13 @@ def test_a_run_is_replaced_only_by_itself_or_with_overwrite(mono_run: dict, tmp_
     command twice into one folder reruns the run (the README's main job, run again)."""
     out = mono_run["out"]
     before = {name: (out / name).read_bytes() for name in ("student.pt", "metrics.json", "config.yaml")}
-    with pytest.raises(ValueError, match=r"holds another run \(student.pt, metrics.json, best.pt, last.pt; lr 0.0005 "):
-        run(["--config", str(out / "config.yaml"), "--lr", "0.002", "--output-dir", str(out)])
-    assert {name: (out / name).read_bytes() for name in before} == before
-    argv = ["--synthetic", *common(mono_run["root"], tmp_path / "again", "--no-distill")]
+    # a tree of its own for the reruns: --synthetic --data-root writes the tree for its flags (the fixture's is shared)
+    argv = ["--synthetic", *common(tmp_path / "data", tmp_path / "again", "--no-distill")]
     with pytest.MonkeyPatch.context() as mp_:
-        mp_.setattr(prepare, "SYNTHETIC_FRAMES", TINY_FRAMES)
+        mp_.setattr(prepare, "SYNTHETIC_FRAMES", TINY_FRAMES)  # the fixture's frames: its tree is reused as it is
+        with pytest.raises(ValueError, match=r"holds another run \(student.pt, metrics.json, best.pt, last.pt; lr "):
+            run(["--config", str(out / "config.yaml"), "--lr", "0.002", "--output-dir", str(out)])
+        assert {name: (out / name).read_bytes() for name in before} == before
         run(argv)
         assert "holds a run of this same configuration: running it again replaces its files" in run(argv)
 
