@@ -38,6 +38,7 @@ from rgbhs.data.ms2 import MS2Dataset
 from rgbhs.data.transforms import normalize_rgb
 from rgbhs.models.config import MSCRFConfig
 from rgbhs.models.mscrf import MSCRF, MSCRFStereo, build_mscrf
+from rgbhs.step import train_step
 from rgbhs.synthetic import prepare
 from thermo_distill.metrics import DEPTH_METRIC_KEYS, DISPARITY_METRIC_KEYS
 
@@ -152,7 +153,8 @@ def test_mono_outputs_and_table(mono_run: dict) -> None:
         assert (out / name).is_file(), name
     # The resolved configuration beside the run reads back as the same run (with --synthetic's choices in it).
     again = cli.resolve_args(cli.parse_command_line(["--config", str(out / "config.yaml")]))
-    assert again.synthetic is True and again.img_size == (32, 64) and again.output_dir == out
+    # not its folder: a run made from the file writes where its own --output-dir says (issue 25 S2)
+    assert again.synthetic is True and again.img_size == (32, 64) and again.output_dir is None
     assert again.teacher_kwargs == json.loads(TEACHER_KWARGS)
     assert list((out / "vis").glob("val_e001_*.png")) and list((out / "vis").glob("test_night_*.png"))
     metrics = json.loads((out / "metrics.json").read_text())
@@ -295,6 +297,19 @@ def test_resume_continues_exactly(mono_run: dict, tmp_path: Path) -> None:
     got_metrics = json.loads((split / "metrics.json").read_text())
     for name, values in expected_metrics.items():
         assert got_metrics[name] == pytest.approx(values, rel=1e-5), name
+
+
+def test_a_train_checkpoint_keeps_the_keys_of_version_1(mono_run: dict) -> None:
+    """The run state (rgbhs.checkpoint.RunState) goes into last.pt under the keys, in the order, that train
+    checkpoints have had since version 1 (so that those of before resume, and new ones load in the code of before),
+    and reads back from them as it was written."""
+    last = torch.load(mono_run["out"] / "last.pt", map_location="cpu", weights_only=True)
+    assert list(last) == [
+        "format", "version", "kind", "model_config", "model", "wrapper", "optimizer", "scheduler", "scaler",
+        "epoch", "step", "best_val", "best_epoch", "val_metrics", "train_depth_sum", "train_depth_count",
+        "train_mean_depth", "rng", "args", "settings"]  # fmt: skip
+    written = ckpts.RunState.from_checkpoint(last).to_checkpoint()
+    assert written == {k: last[k] for k in written} and (last["epoch"], last["step"]) == (1, 2)
 
 
 # --------------------------------------------------------------------------------------------------- DDP
@@ -816,6 +831,74 @@ def test_a_bf16_training_step_gives_finite_float32_losses() -> None:
         assert any(float(g.abs().sum()) > 0 for g in grads), name
     assert all(p.grad is None for p in teacher.parameters())  # frozen
     hs.remove()
+
+
+def test_the_training_step_frees_the_gradients_and_trains_as_the_loop_did() -> None:
+    """rgbhs.step.train_step (the loop's, bench_step's and proxy_study's step) leaves no gradient behind it, does
+    not add gradients left by a backward before it to its own, and two steps of it give bit for bit the losses and
+    weights of the loop's order before it (forward, zero_grad, backward, AdamW step), from the same initialization."""
+
+    def built() -> tuple[torch.nn.Module, torch.optim.Optimizer, object]:
+        torch.manual_seed(0)
+        student = build.build_student(args)
+        hs = build.build_supervision(args, build.build_teacher(args, student.config), student)
+        net = build.TrainNet(student, hs, stereo=False).train()
+        return net, torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=1e-3), hs
+
+    args, cpu, batch = _tiny_step_args(), torch.device("cpu"), _tiny_batch()
+    (net, optimizer, hs), (ref, ref_optimizer, ref_hs) = built(), built()
+    for index in range(2):
+        if index == 1:  # a stray backward between steps: its gradients must not reach the next step's update
+            (sum(p.sum() for p in net.parameters() if p.requires_grad) * 1e3).backward()
+        losses = train_step(net, batch, optimizer, args, cpu)
+        assert all(p.grad is None for p in net.parameters())
+        with build.autocast(args, cpu):
+            expected = ref(batch)
+        ref_optimizer.zero_grad(set_to_none=True)
+        expected["loss"].backward()
+        ref_optimizer.step()
+        assert {k: float(v.detach()) for k, v in losses.items()} == {k: float(v.detach()) for k, v in expected.items()}
+    hs.remove()
+    ref_hs.remove()
+    for (name, got), want in zip(net.state_dict().items(), ref.state_dict().values(), strict=True):
+        assert torch.equal(got, want), name
+
+
+def test_a_run_is_replaced_only_by_itself_or_with_overwrite(mono_run: dict, tmp_path: Path) -> None:
+    """`--config <run>/config.yaml --lr 0.002` into that run's folder stops before anything is trained or written
+    (at fc1e028 it trained into the folder and replaced student.pt, best.pt, last.pt, metrics.json, exit 0); the same
+    command twice into one folder reruns the run (the README's main job, run again)."""
+    out = mono_run["out"]
+    before = {name: (out / name).read_bytes() for name in ("student.pt", "metrics.json", "config.yaml")}
+    # a tree of its own for the reruns: --synthetic --data-root writes the tree for its flags (the fixture's is shared)
+    argv = ["--synthetic", *common(tmp_path / "data", tmp_path / "again", "--no-distill")]
+    with pytest.MonkeyPatch.context() as mp_:
+        mp_.setattr(prepare, "SYNTHETIC_FRAMES", TINY_FRAMES)  # the fixture's frames: its tree is reused as it is
+        with pytest.raises(ValueError, match=r"holds another run \(student.pt, metrics.json, best.pt, last.pt; lr "):
+            run(["--config", str(out / "config.yaml"), "--lr", "0.002", "--output-dir", str(out)])
+        assert {name: (out / name).read_bytes() for name in before} == before
+        run(argv)
+        assert "holds a run of this same configuration: running it again replaces its files" in run(argv)
+
+
+def test_the_loop_frees_the_previous_steps_gradients_before_the_next_forward(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """At every forward of a training run (2 steps of 1 epoch) no parameter holds a gradient: the previous step's
+    are freed before it, not after it (at fc1e028 the loop called zero_grad after the forward, and the second
+    forward ran with the first step's gradients held)."""
+    held: list[int] = []
+    forward = build.TrainNet.forward
+
+    def recording(self, batch):  # type: ignore[no-untyped-def]
+        if self.training:
+            held.append(sum(p.grad is not None for p in self.parameters()))
+        return forward(self, batch)
+
+    monkeypatch.setattr(build.TrainNet, "forward", recording)
+    monkeypatch.setattr(prepare, "SYNTHETIC_FRAMES", TINY_FRAMES)
+    run(["--synthetic", *common(tmp_path / "data", tmp_path / "out", "--no-distill")])
+    assert held == [0, 0]
 
 
 def test_fp16_run_keeps_its_grad_scaler_and_old_checkpoints_still_load(mono_run: dict, tmp_path: Path) -> None:
