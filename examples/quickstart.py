@@ -47,6 +47,7 @@ def main(argv: list[str] | None = None) -> list[float]:
 
     history = []
     for step in range(args.steps):
+        optimizer.zero_grad(set_to_none=True)  # first: the last step's gradients freed before this forward
         with torch.no_grad():
             target = teacher(rgb / 255)
         features = student(thermal)
@@ -55,7 +56,6 @@ def main(argv: list[str] | None = None) -> list[float]:
             + 1.0 * cosine(features, target, weight=confidence)
             + 0.1 * kl(features, target, weight=confidence)
         )
-        optimizer.zero_grad()
         loss.backward()
         optimizer.step()
         history.append(loss.item())
