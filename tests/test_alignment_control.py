@@ -96,6 +96,7 @@ def test_patch_targets_and_the_ridge_probe_recover_a_linear_map() -> None:
         alignment_control.patch_log_depth(torch.ones(1, 1, 20, 32))
 
 
+@pytest.mark.slow  # the positive control's study: 3 trainings of 250 steps
 def test_alignment_alone_transfers_what_only_the_teacher_knows(one_thread: None) -> None:
     train, test = toy_world(96, 0), toy_world(48, 1)
     labelled = {k: v[:16] for k, v in train.items()}  # the probe's 16 labelled images

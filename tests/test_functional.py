@@ -438,6 +438,7 @@ def test_autocast_backward_matches_float32(shape, mode):
     torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-9)
 
 
+@pytest.mark.slow  # inductor builds C++ for the correlation loss: ~15 s of CPU
 def test_torch_compile_fullgraph():
     # inductor on the hot path (the correlation loss), graph capture without code generation for the others:
     # what can fail is tracing (graph breaks), and inductor's C++ build costs ~20 s per function on 2 cores.

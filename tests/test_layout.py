@@ -118,6 +118,7 @@ def test_no_sys_path_edits_in_tests_and_at_most_one_place_in_benchmarks() -> Non
     assert {p.name: edits(p) for p in (ROOT / "benchmarks").glob("*.py") if edits(p)} == {"_examples.py": 1}
 
 
+@pytest.mark.slow  # a Python process a script, each importing torch
 @pytest.mark.parametrize(
     "script", ["train_ms2.py", "predict.py", "export.py", "pretrain_teacher.py", "synthetic_ms2.py"]
 )

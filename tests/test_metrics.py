@@ -291,6 +291,7 @@ def _sync_worker(rank: int, world: int, init_file: str, out_dir: str) -> None:
         dist.destroy_process_group()
 
 
+@pytest.mark.slow  # two spawned gloo processes
 def test_sync_all_reduces_over_two_gloo_processes(tmp_path) -> None:
     mp.spawn(_sync_worker, args=(2, str(tmp_path / "init"), str(tmp_path)), nprocs=2, join=True)
     pred, gt = make_depth(b=4, seed=10)

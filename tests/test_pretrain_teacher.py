@@ -168,6 +168,7 @@ def _tiny_synthetic(root: Path, out: Path, cache: Path, *extra: str) -> list[str
             "2", "--epochs", "1", "--workers", "0", "--num-vis", "0", "--log-every", "1", *extra]  # fmt: skip
 
 
+@pytest.mark.slow  # two --synthetic training runs (end to end)
 def test_synthetic_uses_the_cached_teacher_and_prints_the_comparison(
     tiny_teacher: dict, tmp_path: Path, monkeypatch, one_thread: None
 ) -> None:
@@ -206,6 +207,7 @@ def test_synthetic_uses_the_cached_teacher_and_prints_the_comparison(
     assert first[0]["depth_loss"] == pytest.approx(first[1]["depth_loss"], rel=1e-6)
 
 
+@pytest.mark.slow  # two --synthetic training runs (end to end)
 def test_synthetic_rebuild_flag_and_random_teacher_warning(tiny_teacher: dict, tmp_path: Path, monkeypatch) -> None:
     monkeypatch.setattr(prepare, "SYNTHETIC_FRAMES", TINY_FRAMES)
     calls = []

@@ -49,6 +49,7 @@ def tiny_study(tmp_path_factory: pytest.TempPathFactory, one_thread: None) -> di
     return {"out": out, "argv": argv, "data": json.loads((out / "results.json").read_text())}
 
 
+@pytest.mark.slow  # reads the study's smoke run (tiny_study: a teacher and 4 training runs)
 def test_study_writes_every_run_the_tables_and_the_figure(tiny_study: dict) -> None:
     data, out = tiny_study["data"], tiny_study["out"]
     assert sorted(data["runs"]) == ["B@0.5/seed0", "B@1/seed0", "F@0.5/seed0", "F@1/seed0"]
@@ -69,6 +70,7 @@ def test_study_writes_every_run_the_tables_and_the_figure(tiny_study: dict) -> N
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
 
 
+@pytest.mark.slow  # reads the study's smoke run (tiny_study: a teacher and 4 training runs)
 def test_study_is_resumable(tiny_study: dict, monkeypatch) -> None:
     def no_training(*a, **k):
         raise AssertionError("a run already in results.json was trained again")
@@ -79,6 +81,7 @@ def test_study_is_resumable(tiny_study: dict, monkeypatch) -> None:
     assert again["runs"] == tiny_study["data"]["runs"]
 
 
+@pytest.mark.slow  # reads the study's smoke run (tiny_study: a teacher and 4 training runs)
 def test_study_refuses_another_protocol_and_unknown_conditions(tiny_study: dict) -> None:
     argv = [a if a != "2" else "3" for a in tiny_study["argv"]]  # --steps 3: another protocol, same folder
     with pytest.raises(ValueError, match="another protocol"):

@@ -82,6 +82,7 @@ def _worker(rank: int, init_file: str, out_file: str) -> None:
         dist.destroy_process_group()
 
 
+@pytest.mark.slow  # two spawned gloo processes
 def test_two_gloo_processes_equal_one_process_on_the_whole_batch(tmp_path):
     os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")
     out_file = str(tmp_path / "rank0.pt")

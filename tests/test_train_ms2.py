@@ -225,6 +225,7 @@ def test_eval_only_reproduces_metrics(mono_run: dict, name: str, tmp_path: Path)
             assert got[split][key] == pytest.approx(value, rel=1e-6, abs=1e-9), (split, key)
 
 
+@pytest.mark.slow  # two more training runs (end to end)
 def test_mono_without_distillation_and_with_weights(mono_run: dict, tmp_path: Path) -> None:
     weights = tmp_path / "encoder.pt"
     encoder = build_mscrf("tiny", img_size=(32, 64)).encoder
@@ -241,6 +242,7 @@ def test_mono_without_distillation_and_with_weights(mono_run: dict, tmp_path: Pa
 # --------------------------------------------------------------------------------------------------- stereo
 
 
+@pytest.mark.slow  # a stereo training run each (end to end)
 @pytest.mark.parametrize("distill", [True, False])
 def test_stereo_end_to_end(mono_run: dict, tmp_path: Path, distill: bool) -> None:
     out = tmp_path / "stereo"
@@ -271,6 +273,7 @@ def test_stereo_end_to_end(mono_run: dict, tmp_path: Path, distill: bool) -> Non
 # --------------------------------------------------------------------------------------------------- resume
 
 
+@pytest.mark.slow  # training runs, interrupted and resumed (end to end)
 def test_resume_continues_exactly(mono_run: dict, tmp_path: Path) -> None:
     extra = ["--teacher-kwargs", TEACHER_KWARGS, "--verification", "scale_student", "--align-layers", "1", "3"]
     straight, split = tmp_path / "straight", tmp_path / "split"
@@ -315,6 +318,7 @@ def _ddp_worker(rank: int, world: int, port: int, argv: list[str]) -> None:
         train_ms2.main(argv)
 
 
+@pytest.mark.slow  # two spawned DDP processes, each a training run
 @pytest.mark.skipif(not dist.is_available() or sys.platform == "win32", reason="needs torch.distributed with gloo")
 def test_ddp_two_processes_match_one(mono_run: dict, tmp_path: Path) -> None:
     out = tmp_path / "ddp"
@@ -420,6 +424,7 @@ def test_profile_counts_params_flops_and_time(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------------------------------- data loading
 
 
+@pytest.mark.slow  # a training run with a loader worker process
 def test_preprocess_device_with_a_worker_gives_the_same_run(mono_run: dict, tmp_path: Path) -> None:
     """--preprocess device (normalization and confidence batched on the device, here the CPU) in one persistent
     loader worker: the same run as the worker-side preprocessing in the main process, up to float32 rounding."""
@@ -491,6 +496,7 @@ def _killed_run(root: Path, out: Path, monkeypatch: pytest.MonkeyPatch, name: st
             train_ms2.main(common(root, out, "--teacher-kwargs", TEACHER_KWARGS, "--epochs", "2"))
 
 
+@pytest.mark.slow  # the 2-epoch run (two_epochs) and a killed one
 def test_kill_while_best_is_written_keeps_the_best_epoch(two_epochs: dict, tmp_path: Path, monkeypatch) -> None:
     """Item 5. last.pt (epoch 2, "best epoch 2") is written, the kill comes before best.pt is replaced: before,
     --resume exited 0 with student.pt = epoch 1. Now the resume repairs best.pt from last.pt."""
@@ -507,6 +513,7 @@ def test_kill_while_best_is_written_keeps_the_best_epoch(two_epochs: dict, tmp_p
         assert got[split] == pytest.approx(values, rel=1e-6), split
 
 
+@pytest.mark.slow  # the 2-epoch run (two_epochs) and a killed one
 def test_kill_mid_epoch_resume_leaves_no_duplicated_log_rows(two_epochs: dict, tmp_path: Path, monkeypatch) -> None:
     """Errors list. Killed after epoch 2 was logged but before its last.pt: the resume redoes epoch 2 and, before,
     appended its rows a second time."""
@@ -523,6 +530,7 @@ def test_kill_mid_epoch_resume_leaves_no_duplicated_log_rows(two_epochs: dict, t
     assert [r["step"] for r in rows if r["type"] == "val"] == [2, 4]
 
 
+@pytest.mark.slow  # resumes of the 2-epoch run
 def test_resume_applies_lr_weight_decay_epochs_and_refuses_architecture(two_epochs: dict, tmp_path: Path) -> None:
     """Item 6. Before, --lr and --weight-decay given with --resume were recorded as applied and ignored (the loaded
     optimizer kept its values) and --backbone was ignored."""
@@ -549,6 +557,7 @@ def test_resume_applies_lr_weight_decay_epochs_and_refuses_architecture(two_epoc
             train_ms2.main([*argv, *flags])
 
 
+@pytest.mark.slow  # reads the 2-epoch run (two_epochs)
 def test_eval_only_never_overwrites_the_training_metrics(two_epochs: dict) -> None:
     """Item 7. Before, --eval-only --checkpoint run/last.pt wrote run/metrics.json (student.pt's result)."""
     out = two_epochs["out"]
@@ -762,6 +771,7 @@ def _tiny_batch(batch: int = 2, size: tuple[int, int] = (32, 64)) -> dict[str, t
     }
 
 
+@pytest.mark.slow  # dynamo traces the whole step: ~15 s of CPU
 def test_the_whole_training_step_traces_as_one_graph() -> None:
     """Dynamo traces the RGB-HS step's forward (student with the hooks, teacher, alignment, SILog on depth with
     lidar-like holes) as one graph without a break (SILog broke it three times on its valid pixels). Mono only, as
@@ -818,6 +828,7 @@ def test_a_bf16_training_step_gives_finite_float32_losses() -> None:
     hs.remove()
 
 
+@pytest.mark.slow  # an fp16 training run
 def test_fp16_run_keeps_its_grad_scaler_and_old_checkpoints_still_load(mono_run: dict, tmp_path: Path) -> None:
     """End to end on the CPU: --amp fp16 trains with a GradScaler (its state in last.pt) and saves amp "fp16"; a
     checkpoint that says amp: False and has no teacher_dtype (written before these flags) evaluates exactly as
