@@ -705,6 +705,7 @@ def test_hierarchical_loss_reads_no_value_to_the_host():
     assert len(host.reads) == 1
 
 
+@pytest.mark.slow  # dynamo + AOTAutograd trace the whole objective, forward and backward: ~5 s of CPU each
 @pytest.mark.parametrize("corr_mode", ["columns", "positions"])
 def test_hierarchical_loss_compiles_without_graph_breaks(corr_mode):
     # graph capture of the whole objective, forward and backward, fullgraph (a graph break is an error; aot_eager:
