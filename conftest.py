@@ -19,6 +19,26 @@ def pytest_configure(config: pytest.Config) -> None:
     torch.set_num_threads(1)
 
 
+# The files that cost most CPU (docs/testing.md: 166, 143 and 117 s of the suite's ~620 on a loaded 2-core host).
+_LONGEST_FIRST = ("tests/test_export.py", "tests/test_docs_snippets.py", "tests/test_train_ms2.py")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under pytest-xdist (``--dist loadfile`` hands out whole files in collection order), the longest files start
+    first, so that no worker is left with one of them at the end while the others idle (measured: the whole suite's
+    last 3 minutes on one worker with test_train_ms2.py). A serial run keeps pytest's order. The sort is stable and
+    the same in every worker, as xdist requires."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    root = config.rootpath
+
+    def rank(item: pytest.Item) -> int:
+        path = item.path.relative_to(root).as_posix() if item.path.is_relative_to(root) else ""
+        return _LONGEST_FIRST.index(path) if path in _LONGEST_FIRST else len(_LONGEST_FIRST)
+
+    items.sort(key=rank)
+
+
 @pytest.fixture(autouse=True)
 def _doctest_torch(doctest_namespace):
     doctest_namespace["torch"] = torch
