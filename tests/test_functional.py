@@ -438,6 +438,7 @@ def test_autocast_backward_matches_float32(shape, mode):
     torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-9)
 
 
+@pytest.mark.slow  # inductor builds C++ for the correlation loss: ~15 s of CPU
 def test_torch_compile_fullgraph():
     # inductor on the hot path (the correlation loss), graph capture without code generation for the others:
     # what can fail is tracing (graph breaks), and inductor's C++ build costs ~20 s per function on 2 cores.
@@ -704,6 +705,7 @@ def test_hierarchical_loss_reads_no_value_to_the_host():
     assert len(host.reads) == 1
 
 
+@pytest.mark.slow  # dynamo + AOTAutograd trace the whole objective, forward and backward: ~5 s of CPU each
 @pytest.mark.parametrize("corr_mode", ["columns", "positions"])
 def test_hierarchical_loss_compiles_without_graph_breaks(corr_mode):
     # graph capture of the whole objective, forward and backward, fullgraph (a graph break is an error; aot_eager:
