@@ -874,6 +874,7 @@ def test_the_training_step_frees_the_gradients_and_trains_as_the_loop_did() -> N
         assert torch.equal(got, want), name
 
 
+@pytest.mark.slow  # two training runs end to end (the refusal itself is tested in test_cli_inputs.py)
 def test_a_run_is_replaced_only_by_itself_or_with_overwrite(mono_run: dict, tmp_path: Path) -> None:
     """`--config <run>/config.yaml --lr 0.002` into that run's folder stops before anything is trained or written
     (at fc1e028 it trained into the folder and replaced student.pt, best.pt, last.pt, metrics.json, exit 0); the same
@@ -891,6 +892,7 @@ def test_a_run_is_replaced_only_by_itself_or_with_overwrite(mono_run: dict, tmp_
         assert "holds a run of this same configuration: running it again replaces its files" in run(argv)
 
 
+@pytest.mark.slow  # a training run end to end (the step itself: test_the_training_step_frees_the_gradients_...)
 def test_the_loop_frees_the_previous_steps_gradients_before_the_next_forward(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
