@@ -882,11 +882,23 @@ def test_a_run_is_replaced_only_by_itself_or_with_overwrite(mono_run: dict, tmp_
     out = mono_run["out"]
     before = {name: (out / name).read_bytes() for name in ("student.pt", "metrics.json", "config.yaml")}
     # a tree of its own for the reruns: --synthetic --data-root writes the tree for its flags (the fixture's is shared)
-    argv = ["--synthetic", *common(tmp_path / "data", tmp_path / "again", "--no-distill")]
+    # --teacher-kwargs: no synthetic teacher is pretrained to initialize the student (into the working folder)
+    argv = [
+        "--synthetic",
+        *common(tmp_path / "data", tmp_path / "again", "--no-distill", "--teacher-kwargs", TEACHER_KWARGS),
+    ]
     with pytest.MonkeyPatch.context() as mp_:
         mp_.setattr(prepare, "SYNTHETIC_FRAMES", TINY_FRAMES)  # the fixture's frames: its tree is reused as it is
-        with pytest.raises(ValueError, match=r"holds another run \(student.pt, metrics.json, best.pt, last.pt; lr "):
-            run(["--config", str(out / "config.yaml"), "--lr", "0.002", "--output-dir", str(out)])
+        with pytest.MonkeyPatch.context() as before_any_work:  # refused before the tree or a teacher is prepared
+
+            def prepared(*_: object) -> None:
+                raise AssertionError("the refused run prepared its synthetic data first")
+
+            before_any_work.setattr(train_ms2, "prepare_synthetic", prepared)
+            with pytest.raises(
+                ValueError, match=r"holds another run \(student.pt, metrics.json, best.pt, last.pt; lr "
+            ):
+                run(["--config", str(out / "config.yaml"), "--lr", "0.002", "--output-dir", str(out)])
         assert {name: (out / name).read_bytes() for name in before} == before
         run(argv)
         assert "holds a run of this same configuration: running it again replaces its files" in run(argv)

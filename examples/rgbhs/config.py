@@ -375,10 +375,16 @@ def write_resolved_config(args: argparse.Namespace, parser: argparse.ArgumentPar
     path.write_text(header + yaml.safe_dump(values, sort_keys=False, default_flow_style=None), encoding="utf-8")
 
 
-def check_output_dir(args: argparse.Namespace, parser: argparse.ArgumentParser, output_dir: Path) -> str | None:
+def check_output_dir(
+    args: argparse.Namespace, parser: argparse.ArgumentParser, output_dir: Path, *, early: bool = False
+) -> str | None:
     """Before a new training run writes into ``output_dir``: refuse a folder that holds another run's files
     (:data:`RUN_FILES`) unless ``--overwrite`` is given. The same configuration again (its ``config.yaml`` equal to
     this run's) reruns that run and replaces it with what it gave: allowed, and the returned line says so.
+
+    ``early``: the check before anything is prepared (the synthetic tree, the synthetic teacher): the weight files,
+    which the synthetic teacher sets only later, are left out of the comparison, and where nothing else differs the
+    decision waits for the check at the start of training (returns None).
 
     Raises:
         ValueError: the folder holds a run of another (or an unknown) configuration, with what differs and the
@@ -398,7 +404,14 @@ def check_output_dir(args: argparse.Namespace, parser: argparse.ArgumentParser, 
         theirs = {str(k).replace("_", "-"): v for k, v in dict(theirs).items() if k not in ("output-dir", "output_dir")}
         ours = yaml.safe_load(yaml.safe_dump(resolved_config(args, parser)))  # as it would read back
         keys = sorted(set(ours) | set(theirs))
-        differ = [f"{k} {theirs.get(k)!r} there, {ours.get(k)!r} here" for k in keys if ours.get(k) != theirs.get(k)]
+        later = ("weights", "teacher-weights") if early else ()
+        differ = [
+            f"{k} {theirs.get(k)!r} there, {ours.get(k)!r} here"
+            for k in keys
+            if ours.get(k) != theirs.get(k) and k not in later
+        ]
+    if not differ and early:
+        return None
     if not differ:
         return f"{output_dir} holds a run of this same configuration: running it again replaces its files"
     more = f" and {len(differ) - 4} more" if len(differ) > 4 else ""

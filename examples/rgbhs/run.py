@@ -39,6 +39,7 @@ import torch.distributed as dist
 from rgbhs.build import check_backbones, model_config
 from rgbhs.checkpoint import load_checkpoint, plain_value
 from rgbhs.cli import build_parser, parse_command_line, resolve_args
+from rgbhs.config import check_output_dir
 from rgbhs.evaluate import check_finite_metrics, evaluate_tests
 from rgbhs.profiling import load_model, profile_run
 from rgbhs.runtime import Runtime, init_runtime, seed_everything
@@ -101,6 +102,8 @@ def _main(parsed: argparse.Namespace, rt: Runtime) -> int:
                 f"--synthetic: a CPU-sized configuration (explicit flags override it): {chosen}; encoder "
                 f"{config.encoder} {config.encoder_kwargs}, decoder dims {list(config.crf_dims)}"
             )
+        if not args.eval_only and ckpt is None:  # refuse another run's folder before writing or pretraining anything
+            check_output_dir(args, build_parser(), Path(args.output_dir), early=True)
         root = prepare_synthetic(args, rt)
         if not args.eval_only and ckpt is None:
             synthetic_teacher(args, rt)
