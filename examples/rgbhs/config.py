@@ -382,9 +382,8 @@ def check_output_dir(
     (:data:`RUN_FILES`) unless ``--overwrite`` is given. The same configuration again (its ``config.yaml`` equal to
     this run's) reruns that run and replaces it with what it gave: allowed, and the returned line says so.
 
-    ``early``: the check before anything is prepared (the synthetic tree, the synthetic teacher): the weight files,
-    which the synthetic teacher sets only later, are left out of the comparison, and where nothing else differs the
-    decision waits for the check at the start of training (returns None).
+    ``early``: before anything is prepared, without the weight files (the synthetic teacher sets them later); where
+    nothing else differs it returns None and the check at the start of training decides.
 
     Raises:
         ValueError: the folder holds a run of another (or an unknown) configuration, with what differs and the
@@ -404,12 +403,8 @@ def check_output_dir(
         theirs = {str(k).replace("_", "-"): v for k, v in dict(theirs).items() if k not in ("output-dir", "output_dir")}
         ours = yaml.safe_load(yaml.safe_dump(resolved_config(args, parser)))  # as it would read back
         keys = sorted(set(ours) | set(theirs))
-        later = ("weights", "teacher-weights") if early else ()
-        differ = [
-            f"{k} {theirs.get(k)!r} there, {ours.get(k)!r} here"
-            for k in keys
-            if ours.get(k) != theirs.get(k) and k not in later
-        ]
+        keys = [k for k in keys if not (early and k in ("weights", "teacher-weights"))]
+        differ = [f"{k} {theirs.get(k)!r} there, {ours.get(k)!r} here" for k in keys if ours.get(k) != theirs.get(k)]
     if not differ and early:
         return None
     if not differ:
