@@ -19,22 +19,34 @@ def pytest_configure(config: pytest.Config) -> None:
     torch.set_num_threads(1)
 
 
-# The files that cost most CPU (docs/testing.md: 166, 143 and 117 s of the suite's ~620 on a loaded 2-core host).
-_LONGEST_FIRST = ("tests/test_export.py", "tests/test_docs_snippets.py", "tests/test_train_ms2.py")
+# The scheduling units of the whole suite under ``--dist loadgroup`` (README's test command). A test file is one unit
+# (its module fixtures, a tiny trained run or a synthetic tree, are built once, on one worker), except the files whose
+# tests share nothing (each test exports its own model or runs its own process): there each test is a unit, so that no
+# worker is left with 100 s of one file at the end. The heavy units start first, in this order, so the workers end
+# together on small units (measured CPU seconds from a fresh clone at 03e8ce6, 2-core EPYC: docs/testing.md).
+_ONE_TEST_A_UNIT = ("tests/test_export.py", "tests/test_docs_snippets.py")
+_HEAVY_FIRST = ("tests/test_train_ms2.py", "tests/test_export.py", "tests/test_docs_snippets.py")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Under pytest-xdist (``--dist loadfile`` hands out whole files in collection order), the longest files start
-    first, so that no worker is left with one of them at the end while the others idle (measured: the whole suite's
-    last 3 minutes on one worker with test_train_ms2.py). A serial run keeps pytest's order. The sort is stable and
-    the same in every worker, as xdist requires."""
+    """Under pytest-xdist, each test of a file outside :data:`_ONE_TEST_A_UNIT` gets the file's ``xdist_group``, and
+    the files of :data:`_HEAVY_FIRST` come first. ``--dist loadgroup`` then hands out whole groups, and single tests
+    of the other files, in this order; ``--no-loadscope-reorder`` keeps it (by default xdist >= 3.5 sorts the units
+    by their number of tests, which put the 4 tests of test_export.py, 112 s, last, on one worker). The sort is stable
+    and the same in every worker, as xdist requires. A serial run keeps pytest's order and groups nothing."""
     if not os.environ.get("PYTEST_XDIST_WORKER"):
         return
     root = config.rootpath
 
+    def path(item: pytest.Item) -> str:
+        return item.path.relative_to(root).as_posix() if item.path.is_relative_to(root) else str(item.path)
+
+    for item in items:
+        if path(item) not in _ONE_TEST_A_UNIT:
+            item.add_marker(pytest.mark.xdist_group(path(item)))
+
     def rank(item: pytest.Item) -> int:
-        path = item.path.relative_to(root).as_posix() if item.path.is_relative_to(root) else ""
-        return _LONGEST_FIRST.index(path) if path in _LONGEST_FIRST else len(_LONGEST_FIRST)
+        return _HEAVY_FIRST.index(path(item)) if path(item) in _HEAVY_FIRST else len(_HEAVY_FIRST)
 
     items.sort(key=rank)
 

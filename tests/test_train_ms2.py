@@ -921,7 +921,13 @@ def test_the_loop_frees_the_previous_steps_gradients_before_the_next_forward(
 
     monkeypatch.setattr(build.TrainNet, "forward", recording)
     monkeypatch.setattr(prepare, "SYNTHETIC_FRAMES", TINY_FRAMES)
-    run(["--synthetic", *common(tmp_path / "data", tmp_path / "out", "--no-distill")])
+    # --teacher-kwargs: no synthetic teacher is pretrained to initialize the student (35 s, into the working folder)
+    run(
+        [
+            "--synthetic",
+            *common(tmp_path / "data", tmp_path / "out", "--no-distill", "--teacher-kwargs", TEACHER_KWARGS),
+        ]
+    )
     assert held == [0, 0]
 
 
