@@ -1,5 +1,6 @@
-"""Suite-wide set-up: one intra-op thread everywhere, and the doctest namespace of the package's docstring examples
-(run by pytest with --doctest-modules)."""
+"""Suite-wide set-up: one intra-op thread everywhere, the scheduling units under pytest-xdist, a guard against tests
+that write into the working folder's ``runs/``, and the doctest namespace of the package's docstring examples (run by
+pytest with --doctest-modules)."""
 
 from __future__ import annotations
 
@@ -49,6 +50,39 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         return _HEAVY_FIRST.index(path(item)) if path(item) in _HEAVY_FIRST else len(_HEAVY_FIRST)
 
     items.sort(key=rank)
+
+
+# What the working folder's runs/ held when the session started (the main job's caches and runs live there).
+_RUNS_BEFORE: set[str] = set()
+
+
+def _runs(config: pytest.Config) -> set[str]:
+    runs = config.rootpath / "runs"
+    return {p.relative_to(runs).as_posix() for p in runs.glob("*/*")} if runs.is_dir() else set()
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    _RUNS_BEFORE.update(_runs(session.config))
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """A test that leaves something new in the working folder's ``runs/`` fails the session: on a fresh clone such
+    a test paid for the synthetic teacher's pretraining (35-53 s of the suite, twice) and left it for the tests after
+    it, so their times and their inputs depended on the order. Tests write under ``tmp_path`` (``--output-dir``,
+    ``--data-cache``, ``--teacher-cache``), or build no synthetic teacher (``--teacher-kwargs``). Checked once, by
+    the process that started the session (not by each xdist worker)."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    new = sorted(_runs(session.config) - _RUNS_BEFORE)
+    if new:
+        reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+        message = (
+            f"the tests wrote into the working folder's runs/ (new: {', '.join(new)}); a test must write under "
+            "tmp_path (--output-dir, --data-cache, --teacher-cache) or build no synthetic teacher (--teacher-kwargs)"
+        )
+        if reporter is not None:
+            reporter.write_line(f"\nERROR: {message}", red=True, bold=True)
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
 @pytest.fixture(autouse=True)
