@@ -7,10 +7,10 @@ import os
 import sys
 
 import pytest
-import timm
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
+from _ddp_pair import build
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
@@ -22,15 +22,6 @@ STEPS = 2
 pytestmark = pytest.mark.skipif(
     not dist.is_available() or sys.platform == "win32", reason="needs torch.distributed with gloo"
 )
-
-
-def build() -> tuple[nn.Module, nn.Module]:
-    """Teacher wider than the student (so the projectors are exercised too), same weights in every process."""
-    torch.manual_seed(0)
-    kw = dict(pretrained=False, depth=2, num_heads=2, init_values=1.0, num_classes=0)
-    teacher = timm.create_model("vit_small_patch16_dinov3", embed_dim=32, **kw)
-    student = timm.create_model("vit_small_patch16_dinov3", embed_dim=16, **kw)
-    return teacher.double(), student.double()
 
 
 def batch(step: int) -> tuple[torch.Tensor, torch.Tensor]:
